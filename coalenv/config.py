@@ -1,0 +1,333 @@
+"""Validated, frozen configuration of a platoon and of the gain design.
+
+`PlatoonConfig` fixes the plant, the cost, the communication graph and the
+observer set-up (SPEC section 2).  `DesignOptions` fixes how the LMIs are
+solved.  Both are frozen dataclasses; every field is checked in
+``__post_init__`` and a bad value raises ``ValueError`` naming the field and
+its valid range.  ``from_dict`` rejects unknown keys with the list of valid
+ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+#: The paper's initial condition (section 6), car by car: [Δd_i, Δv_i, a_i].
+PAPER_X0: tuple[tuple[float, float, float], ...] = (
+    (5.0, 4.5, 2.5),
+    (-3.5, -4.0, -4.5),
+    (2.0, 2.5, 3.0),
+    (-2.5, -3.0, -2.0),
+)
+#: The paper's initial estimation error on every acceleration a_i [m/s^2].
+PAPER_ACCEL_ERROR = 10.0
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of its valid range or unknown."""
+
+
+def _finite(name: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name}: expected a real number but found {value!r}") from None
+    if not math.isfinite(v):
+        raise ConfigError(f"{name}: expected a finite number but found {value!r}")
+    return v
+
+
+def _positive(name: str, value: Any) -> float:
+    v = _finite(name, value)
+    if v <= 0:
+        raise ConfigError(f"{name}: expected a value > 0 but found {value!r}")
+    return v
+
+
+def _nonneg(name: str, value: Any) -> float:
+    v = _finite(name, value)
+    if v < 0:
+        raise ConfigError(f"{name}: expected a value >= 0 but found {value!r}")
+    return v
+
+
+def _int_at_least(name: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int,)) and not (
+        isinstance(value, float) and value.is_integer()
+    ):
+        raise ConfigError(f"{name}: expected an integer >= {low} but found {value!r}")
+    v = int(value)
+    if v < low:
+        raise ConfigError(f"{name}: expected an integer >= {low} but found {value!r}")
+    return v
+
+
+def _check_keys(cls: type, data: Mapping[str, Any]) -> None:
+    valid = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(valid))
+    if unknown:
+        raise ConfigError(
+            f"{cls.__name__}: unknown key(s) {unknown}; valid keys are {valid}"
+        )
+
+
+def chain_links(n_cars: int) -> tuple[tuple[int, int], ...]:
+    """The paper's chain graph: links {1,2}, {2,3}, ..., {N-1,N} (cars 1-based)."""
+    return tuple((i, i + 1) for i in range(1, n_cars))
+
+
+@dataclass(frozen=True)
+class PlatoonConfig:
+    """A platoon of N cars following a leader, and how its cars may talk.
+
+    Cars are numbered 1..N; car 0 is the leader with ``a_0 = u_0 = 0``.
+    Every field is validated; tuples may be given as any sequence.
+    """
+
+    n_cars: int = 4
+    """Number of follower cars N (>= 1)."""
+    tau: float | tuple[float, ...] = 0.1
+    """Engine time constant [s], one per car (a scalar is broadcast)."""
+    headway: float = 0.7
+    """Time headway h [s] of the spacing policy d_r = r + h v."""
+    ts: float = 0.01
+    """Sampling time Ts [s] of the exact zero-order-hold discretisation."""
+    links: tuple[tuple[int, int], ...] | None = None
+    """Communication links as pairs of 1-based car numbers; None = the chain."""
+    q_x: float = 1.0
+    """State weight: Q_x = q_x I."""
+    r: float = 0.1
+    """Input weight: R = r I."""
+    q_e: float = 0.1
+    """Estimation-error weight: Q_e = q_e I."""
+    link_cost: float = 2.4
+    """Cost c per enabled link per plant step."""
+    kappa_steps: int = 100
+    """κ in plant steps: the switching rule adds κ c |Λ|."""
+    period_steps: int = 100
+    """Switching period T in plant steps."""
+    observer_p_block: tuple[tuple[float, float, float], ...] = (
+        (1.0, 0.0, 0.0),
+        (0.0, 1.0, 0.0),
+        (0.0, 0.0, 1.0),
+    )
+    """3x3 block of the common observer matrix 𝐏 = blkdiag(block, ..., block)."""
+    omega_bound_state: tuple[float, float, float] = (10.0, 10.0, 10.0)
+    """Half-widths of the box V_o on each car's [Δd, Δv, a] (m, m/s, m/s^2)."""
+    omega_bound_input: float = 20.0
+    """Half-width of the box V_o on each input u_i [m/s^2]."""
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        n = _int_at_least("n_cars", self.n_cars, 1)
+        set_(self, "n_cars", n)
+        tau = self.tau
+        if isinstance(tau, (int, float)) and not isinstance(tau, bool):
+            taus = (float(tau),) * n
+        else:
+            taus = tuple(tau)  # type: ignore[arg-type]
+            if len(taus) != n:
+                raise ConfigError(
+                    f"tau: expected a scalar or {n} values (one per car) but found {len(taus)}"
+                )
+        taus = tuple(_positive(f"tau[{i}]", t) for i, t in enumerate(taus))
+        set_(self, "tau", taus)
+        set_(self, "headway", _nonneg("headway", self.headway))
+        set_(self, "ts", _positive("ts", self.ts))
+        for name in ("q_x", "r", "q_e"):
+            set_(self, name, _positive(name, getattr(self, name)))
+        set_(self, "link_cost", _nonneg("link_cost", self.link_cost))
+        set_(self, "kappa_steps", _int_at_least("kappa_steps", self.kappa_steps, 0))
+        set_(self, "period_steps", _int_at_least("period_steps", self.period_steps, 1))
+        set_(self, "links", _validate_links(self.links, n))
+        blk = tuple(tuple(float(v) for v in row) for row in self.observer_p_block)
+        if len(blk) != 3 or any(len(row) != 3 for row in blk):
+            raise ConfigError("observer_p_block: expected a 3x3 matrix")
+        import numpy as np
+
+        b = np.array(blk)
+        if not np.all(np.isfinite(b)) or not np.allclose(b, b.T, rtol=0, atol=0):
+            raise ConfigError("observer_p_block: expected a finite symmetric 3x3 matrix")
+        if np.linalg.eigvalsh(b).min() <= 0:
+            raise ConfigError("observer_p_block: expected a positive definite matrix")
+        set_(self, "observer_p_block", blk)
+        osb = tuple(self.omega_bound_state)
+        if len(osb) != 3:
+            raise ConfigError("omega_bound_state: expected 3 values for [Δd, Δv, a]")
+        set_(
+            self,
+            "omega_bound_state",
+            tuple(_positive(f"omega_bound_state[{i}]", v) for i, v in enumerate(osb)),
+        )
+        set_(self, "omega_bound_input", _positive("omega_bound_input", self.omega_bound_input))
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def n_x(self) -> int:
+        return 3 * self.n_cars
+
+    @property
+    def n_u(self) -> int:
+        return self.n_cars
+
+    @property
+    def n_y(self) -> int:
+        return 2 * self.n_cars
+
+    @property
+    def n_links(self) -> int:
+        assert self.links is not None
+        return len(self.links)
+
+    # ---------------------------------------------------------- constructors
+    @classmethod
+    def paper(cls) -> PlatoonConfig:
+        """The paper's setup: N = 4, τ = 0.1 s, h = 0.7, Ts = 0.01 s, chain links."""
+        return cls()
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> PlatoonConfig:
+        _check_keys(cls, data)
+        d = dict(data)
+        if "links" in d and d["links"] is not None:
+            d["links"] = tuple(tuple(p) for p in d["links"])
+        if "observer_p_block" in d:
+            d["observer_p_block"] = tuple(tuple(r) for r in d["observer_p_block"])
+        if "tau" in d and isinstance(d["tau"], list):
+            d["tau"] = tuple(d["tau"])
+        return cls(**d)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> PlatoonConfig:
+        """Read a config from a ``.json``, ``.yml`` or ``.yaml`` file."""
+        return cls.from_dict(_read_mapping(path, "PlatoonConfig"))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["tau"] = list(self.tau)  # type: ignore[arg-type]
+        d["links"] = [list(p) for p in self.links]  # type: ignore[union-attr]
+        d["observer_p_block"] = [list(r) for r in self.observer_p_block]
+        d["omega_bound_state"] = list(self.omega_bound_state)
+        return d
+
+    def replace(self, **changes: Any) -> PlatoonConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def _validate_links(links: Sequence[Sequence[int]] | None, n: int) -> tuple[tuple[int, int], ...]:
+    if links is None:
+        return chain_links(n)
+    out: list[tuple[int, int]] = []
+    seen: set[frozenset[int]] = set()
+    for k, pair in enumerate(links):
+        p = tuple(pair)
+        if len(p) != 2:
+            raise ConfigError(f"links[{k}]: expected a pair of car numbers but found {pair!r}")
+        i, j = (_int_at_least(f"links[{k}]", v, 1) for v in p)
+        for v in (i, j):
+            if v > n:
+                raise ConfigError(
+                    f"links[{k}]: car {v} does not exist; cars are numbered 1..{n}"
+                )
+        if i == j:
+            raise ConfigError(f"links[{k}]: a link from car {i} to itself is not allowed")
+        key = frozenset((i, j))
+        if key in seen:
+            raise ConfigError(f"links[{k}]: duplicate link {{{i}, {j}}}")
+        seen.add(key)
+        out.append((i, j))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class DesignOptions:
+    """How the three LMI problems of every topology are solved and checked."""
+
+    scale: float = 1000.0
+    """Design with Q/scale and multiply the certificates back (SPEC §4)."""
+    epsilon: float = 0.01
+    """Weight ε of β in the observer objective σ + ε β."""
+    analysis_margin: float = 1e-3
+    """Strictness of 𝔸ᵀP𝔸 - P ⪯ -(1 + margin) Q_Λ (relative to Q_Λ)."""
+    controller_margin: float = 1e-6
+    """Strictness of the controller LMI, relative to the largest entry of 𝒬^-1."""
+    observer_margin: float = 1e-9
+    """Strictness of the observer LMI (absolute, 𝐏 units)."""
+    tol: float = 1e-9
+    """Clarabel gap and feasibility tolerances."""
+    max_iter: int = 200
+    processes: int = 2
+    """Worker processes for the design (1 = in this process)."""
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "scale", _positive("scale", self.scale))
+        set_(self, "epsilon", _nonneg("epsilon", self.epsilon))
+        for name in ("analysis_margin", "controller_margin", "observer_margin", "tol"):
+            set_(self, name, _positive(name, getattr(self, name)))
+        set_(self, "max_iter", _int_at_least("max_iter", self.max_iter, 1))
+        set_(self, "processes", _int_at_least("processes", self.processes, 1))
+
+    def solver_dict(self) -> dict[str, Any]:
+        """The options that change the designed numbers (not ``processes``)."""
+        d = dataclasses.asdict(self)
+        d.pop("processes")
+        return d
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> DesignOptions:
+        _check_keys(cls, data)
+        return cls(**data)
+
+
+def _read_mapping(path: str | Path, what: str) -> dict[str, Any]:
+    p = Path(path)
+    text = p.read_text()
+    if p.suffix in (".yml", ".yaml"):
+        import yaml
+
+        data = yaml.safe_load(text)
+    else:
+        data = json.loads(text)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of {what} fields")
+    return data
+
+
+#: Version of the design algorithm; bump when the LMIs or their post-processing change.
+DESIGN_VERSION = 1
+
+
+#: The config fields that change the designed gains (costs c, κ and T do not).
+DESIGN_FIELDS = (
+    "n_cars",
+    "tau",
+    "headway",
+    "ts",
+    "links",
+    "q_x",
+    "r",
+    "q_e",
+    "observer_p_block",
+    "omega_bound_state",
+    "omega_bound_input",
+)
+
+
+def fingerprint(config: PlatoonConfig, options: DesignOptions) -> str:
+    """A hash of everything that changes a designed gain table."""
+    cfg = config.to_dict()
+    payload = {
+        "design_version": DESIGN_VERSION,
+        "config": {k: cfg[k] for k in DESIGN_FIELDS},
+        "options": options.solver_dict(),
+    }
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:32]

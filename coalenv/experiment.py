@@ -1,0 +1,194 @@
+"""The paper's experiment (section 6): coalitional, centralized, decentralized.
+
+`run_closed_loop` simulates the exact output-feedback loop step by step for
+a horizon, asking a chooser for a topology every ``T`` steps, and keeps the
+agents' ellipsoid bound ``ρ`` with the *active* topology's ``β, σ``
+(``ρ ← β ρ + σ`` every plant step).  The paper's pseudo-code updates one
+``ρ_Λ`` per candidate; we keep the single bound that is valid for the error
+that really occurred (docs/choices.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .closedloop import cost_weights, masked_plant, rho_after, simulate_steps
+from .config import PAPER_ACCEL_ERROR, PAPER_X0, PlatoonConfig
+from .gains import GainTable
+from .model import observer_matrix, plant
+from .switching import SwitchingRule
+from .topology import masks as topology_masks
+from .topology import n_links_on, n_topologies
+
+#: The paper's table (section 6) and the settling time it reports.
+PAPER_RESULTS = {
+    "coalitional": {"J_x": 1.48e4, "J_e": 200.6},
+    "centralized": {"J_x": 1.46e4, "J_e": 200.6},
+    "decentralized": {"J_x": 2.27e4, "J_e": 211.63},
+}
+#: Default horizon of the reproduction [s]; the paper does not state one.
+PAPER_HORIZON_S = 20.0
+
+Chooser = Callable[[int, np.ndarray, np.ndarray, float, int], int]
+
+
+def paper_initial_condition(config: PlatoonConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(x0, xhat0)``: the paper's state and the 10 m/s² error on every ``a_i``."""
+    config = config or PlatoonConfig.paper()
+    if config.n_cars != 4:
+        raise ValueError(f"the paper's initial condition is for N = 4 but found N = {config.n_cars}")
+    x0 = np.array(PAPER_X0, dtype=float).reshape(-1)
+    e0 = np.zeros(12)
+    e0[2::3] = PAPER_ACCEL_ERROR
+    return x0, x0 + e0
+
+
+@dataclass
+class Trajectory:
+    """A closed-loop run: stage-by-stage records and the summed costs."""
+
+    t: np.ndarray
+    X: np.ndarray
+    U: np.ndarray
+    E: np.ndarray
+    rho: np.ndarray
+    topologies: list[int]
+    J_x: float
+    J_e: float
+    comm: float
+    period_steps: int
+    decisions: list[np.ndarray] = field(default_factory=list)
+
+    @property
+    def links_mean(self) -> float:
+        """Mean number of links on, weighted by plant steps."""
+        steps = [min(self.period_steps, len(self.t) - i * self.period_steps) for i in range(len(self.topologies))]
+        return float(np.average([n_links_on(m) for m in self.topologies], weights=steps))
+
+    def summary(self) -> dict:
+        return {
+            "J_x": self.J_x,
+            "J_e": self.J_e,
+            "comm": self.comm,
+            "links_mean": self.links_mean,
+            "topologies": [int(m) for m in self.topologies],
+        }
+
+
+def run_closed_loop(
+    table: GainTable,
+    chooser: Chooser,
+    x0: np.ndarray,
+    xhat0: np.ndarray,
+    horizon_steps: int,
+    u0: np.ndarray | None = None,
+    rho0: float | None = None,
+    initial_topology: int | None = None,
+) -> Trajectory:
+    """Simulate ``horizon_steps`` plant steps, choosing a topology every ``T``.
+
+    ``chooser(k, xhat, u, rho, current) -> mask`` sees only what the agents
+    know.  ``rho0`` defaults to ``(x̂0 - x0)ᵀ 𝐏 (x̂0 - x0)``: the agents are
+    told the size of the initial error, not its value.
+    """
+    cfg = table.config
+    p = plant(cfg)
+    wx, we = cost_weights(cfg)
+    x = np.asarray(x0, dtype=float).copy()
+    xhat = np.asarray(xhat0, dtype=float).copy()
+    u = np.zeros(cfg.n_u) if u0 is None else np.asarray(u0, dtype=float).copy()
+    for name, v, n in (("x0", x, cfg.n_x), ("xhat0", xhat, cfg.n_x), ("u0", u, cfg.n_u)):
+        if v.shape != (n,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"{name}: expected a finite array of shape ({n},) but found {v.shape}")
+    e0 = xhat - x
+    rho = float(e0 @ observer_matrix(cfg) @ e0) if rho0 is None else float(rho0)
+    current = n_topologies(cfg) - 1 if initial_topology is None else int(initial_topology)
+    T = cfg.period_steps
+    xs, us, es, rhos, tops = [], [], [], [], []
+    jx = je = comm = 0.0
+    k = 0
+    while k < horizon_steps:
+        current = int(chooser(k, xhat.copy(), u.copy(), rho, current))
+        g = table[current]
+        mk = topology_masks(current, cfg)
+        a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
+        steps = min(T, horizon_steps - k)
+        out = simulate_steps(p, a_lam, b_lam, g.Kx, g.Ku, g.L, x, u, xhat, steps, wx, we, record=True)
+        xs.append(out["X"])
+        us.append(out["U"])
+        es.append(out["E"])
+        r = rho
+        for _ in range(steps):
+            rhos.append(r)
+            r = g.beta * r + g.sigma
+        rho = r
+        jx += out["J_x"]
+        je += out["J_e"]
+        comm += cfg.link_cost * n_links_on(current) * steps
+        tops.append(current)
+        x, u, xhat = out["x"], out["u"], out["xhat"]
+        k += steps
+    return Trajectory(
+        t=np.arange(horizon_steps) * cfg.ts,
+        X=np.vstack(xs),
+        U=np.vstack(us),
+        E=np.vstack(es),
+        rho=np.array(rhos),
+        topologies=tops,
+        J_x=jx,
+        J_e=je,
+        comm=comm,
+        period_steps=T,
+    )
+
+
+def fixed_chooser(mask: int) -> Chooser:
+    def choose(k, xhat, u, rho, current):  # noqa: ARG001
+        return mask
+
+    return choose
+
+
+def lmi_chooser(table: GainTable) -> Chooser:
+    rule = SwitchingRule(table)
+
+    def choose(k, xhat, u, rho, current):  # noqa: ARG001
+        return rule.choose(xhat, u, rho, current)
+
+    return choose
+
+
+def reproduce(table: GainTable, horizon_s: float = PAPER_HORIZON_S) -> dict[str, Trajectory]:
+    """Run the three schemes of the paper from its initial condition."""
+    cfg = table.config
+    x0, xhat0 = paper_initial_condition(cfg)
+    steps = int(round(horizon_s / cfg.ts))
+    full = n_topologies(cfg) - 1
+    return {
+        "coalitional": run_closed_loop(table, lmi_chooser(table), x0, xhat0, steps),
+        "centralized": run_closed_loop(table, fixed_chooser(full), x0, xhat0, steps),
+        "decentralized": run_closed_loop(table, fixed_chooser(0), x0, xhat0, steps),
+    }
+
+
+def check_paper_targets(summary: dict) -> dict[str, tuple[bool, str]]:
+    """The issue's paper-match targets, evaluated on a reproduce JSON summary."""
+    s = summary["schemes"]
+    co, ce, de = s["coalitional"], s["centralized"], s["decentralized"]
+    r_dec = de["J_x"] / ce["J_x"]
+    r_co = co["J_x"] / ce["J_x"]
+    comm_ratio = co["comm"] / ce["comm"]
+    return {
+        "ordering J_x: centralized <= coalitional < decentralized": (
+            ce["J_x"] <= co["J_x"] < de["J_x"],
+            f"{ce['J_x']:.4g} <= {co['J_x']:.4g} < {de['J_x']:.4g}",
+        ),
+        "J_x(dec)/J_x(cen) in [1.40, 1.70] (paper 1.555)": (1.40 <= r_dec <= 1.70, f"{r_dec:.4f}"),
+        "J_x(coal)/J_x(cen) <= 1.03 (paper 1.014)": (r_co <= 1.03, f"{r_co:.4f}"),
+        "J_x(cen) within 15% of 1.46e4": (abs(ce["J_x"] / 1.46e4 - 1) <= 0.15, f"{ce['J_x']:.4g}"),
+        "comm(coal) < 25% of comm(cen)": (comm_ratio < 0.25, f"{comm_ratio:.4f}"),
+        "J_e(coal) <= J_e(dec)": (co["J_e"] <= de["J_e"], f"{co['J_e']:.4g} <= {de['J_e']:.4g}"),
+    }

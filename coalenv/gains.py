@@ -1,0 +1,272 @@
+"""`GainTable`: the certified gains of every topology, saved, cached and shipped.
+
+``design_gains(config)`` returns the table for ``config``: the table shipped
+inside the package when ``config`` is the paper's setup, else a cached
+design, else a fresh design (which is then cached).  Every table carries a
+fingerprint of the config fields and design options that shape it; loading
+checks the fingerprint and re-verifies every topology in numpy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import warnings
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import DesignOptions, PlatoonConfig, fingerprint
+from .design import DesignError, TopologyGains, VerificationError, design_all, verify_topology
+from .topology import n_links_on, n_topologies, paper_name
+
+FORMAT_VERSION = 1
+SHIPPED_PATH = Path(__file__).with_name("data") / "paper_gains.npz"
+_ARRAYS = ("Kx", "Ku", "L", "P", "Pz")
+
+
+class GainTableError(ValueError):
+    """A gain-table file is corrupt, truncated, or made for another config."""
+
+
+@dataclass
+class GainTable:
+    """Per-topology certified gains, keyed by link bitmask.
+
+    ``table[mask]`` is a `TopologyGains` (``Kx, Ku, L, P, Pz, beta, sigma``,
+    ``status``, ``margins``); ``table.items()`` yields every topology that
+    passed; ``table.dropped`` maps each failed topology to its reason.
+    """
+
+    config: PlatoonConfig
+    options: DesignOptions
+    gains: dict[int, TopologyGains]
+    dropped: dict[int, str] = field(default_factory=dict)
+    design_time: float = 0.0
+    source: str = "designed"
+
+    @property
+    def fingerprint(self) -> str:
+        return fingerprint(self.config, self.options)
+
+    def __getitem__(self, mask: int) -> TopologyGains:
+        try:
+            return self.gains[int(mask)]
+        except KeyError:
+            if int(mask) in self.dropped:
+                raise KeyError(f"topology {mask} was dropped: {self.dropped[int(mask)]}") from None
+            raise KeyError(f"topology {mask} is not in this table (valid: {list(self.gains)})") from None
+
+    def __contains__(self, mask: object) -> bool:
+        return mask in self.gains
+
+    def __len__(self) -> int:
+        return len(self.gains)
+
+    def items(self) -> Iterator[tuple[int, TopologyGains]]:
+        return iter(self.gains.items())
+
+    @property
+    def masks(self) -> list[int]:
+        return list(self.gains)
+
+    # ------------------------------------------------------------------ I/O
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays: dict[str, np.ndarray] = {}
+        meta_top = {}
+        for mask, g in self.gains.items():
+            for name in _ARRAYS:
+                arrays[f"t{mask}_{name}"] = getattr(g, name)
+            meta_top[str(mask)] = {
+                "beta": g.beta,
+                "sigma": g.sigma,
+                "status": g.status,
+                "margins": g.margins,
+                "time": g.time,
+            }
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "fingerprint": self.fingerprint,
+            "config": self.config.to_dict(),
+            "options": self.options.solver_dict(),
+            "topologies": meta_top,
+            "dropped": {str(k): v for k, v in self.dropped.items()},
+            "design_time": self.design_time,
+        }
+        arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(
+        cls,
+        path: str | Path,
+        config: PlatoonConfig | None = None,
+        options: DesignOptions | None = None,
+        verify: bool = True,
+    ) -> GainTable:
+        """Load a table; with ``config`` (and ``options``) check it was made for them."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(bytes(z["meta"]).decode())
+                if meta.get("format_version") != FORMAT_VERSION:
+                    raise GainTableError(
+                        f"{path}: expected format version {FORMAT_VERSION} "
+                        f"but found {meta.get('format_version')}"
+                    )
+                file_cfg = PlatoonConfig.from_dict(meta["config"])
+                file_opt = DesignOptions.from_dict(meta["options"])
+                gains = {}
+                for key, tm in meta["topologies"].items():
+                    mask = int(key)
+                    arr = {n: np.array(z[f"t{mask}_{n}"], dtype=float) for n in _ARRAYS}
+                    gains[mask] = TopologyGains(
+                        mask=mask,
+                        beta=float(tm["beta"]),
+                        sigma=float(tm["sigma"]),
+                        status=dict(tm["status"]),
+                        margins={k: float(v) for k, v in tm["margins"].items()},
+                        time=float(tm["time"]),
+                        **arr,
+                    )
+                dropped = {int(k): str(v) for k, v in meta["dropped"].items()}
+        except GainTableError:
+            raise
+        except FileNotFoundError:
+            raise GainTableError(f"{path}: no such gain-table file") from None
+        except (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as exc:
+            raise GainTableError(f"{path}: corrupt or truncated gain table ({type(exc).__name__}: {exc})") from None
+        table = cls(file_cfg, file_opt, dict(sorted(gains.items())), dropped, meta.get("design_time", 0.0), str(path))
+        if meta.get("fingerprint") != table.fingerprint:
+            raise GainTableError(f"{path}: stored fingerprint does not match its own contents")
+        if config is not None:
+            want = fingerprint(config, options if options is not None else file_opt)
+            if want != table.fingerprint:
+                raise GainTableError(
+                    f"{path}: made for another config or design options "
+                    f"(expected fingerprint {want} but found {table.fingerprint})"
+                )
+            table.config = config
+        if verify:
+            for mask, g in table.gains.items():
+                try:
+                    verify_topology(table.config, g)
+                except VerificationError as exc:
+                    raise GainTableError(f"{path}: topology {mask} fails verification: {exc}") from None
+        return table
+
+    # --------------------------------------------------------------- report
+    def report(self) -> str:
+        """A plain-text design report: per topology status, margins, β, σ, time."""
+        cfg = self.config
+        lines = [
+            f"design report: N={cfg.n_cars}, {cfg.n_links} links, "
+            f"{len(self.gains)}/{n_topologies(cfg)} topologies certified "
+            f"(fingerprint {self.fingerprint}, source {self.source})",
+            f"{'mask':>5} {'name':>6} {'links':>5} {'status (ctrl/obs/ana)':<34} "
+            f"{'m_ctrl':>9} {'m_obs':>9} {'m_ana':>9} {'1-rad':>9} {'beta':>7} {'sigma':>10} {'time':>6}",
+        ]
+        for mask in range(n_topologies(cfg)):
+            name = paper_name(mask, cfg)
+            if mask in self.gains:
+                g = self.gains[mask]
+                st = "/".join(g.status.get(k, "?") for k in ("controller", "observer", "analysis"))
+                m = g.margins
+                lines.append(
+                    f"{mask:>5} {name:>6} {n_links_on(mask):>5} {st:<34} "
+                    f"{m['controller']:>9.2e} {m['observer']:>9.2e} {m['analysis']:>9.2e} "
+                    f"{m['radius']:>9.2e} {g.beta:>7.4f} {g.sigma:>10.3e} {g.time:>5.2f}s"
+                )
+            else:
+                lines.append(f"{mask:>5} {name:>6} {n_links_on(mask):>5} DROPPED: {self.dropped.get(mask, '?')}")
+        lines.append(f"total design time {self.design_time:.2f} s")
+        return "\n".join(lines)
+
+
+# ------------------------------------------------------------------- cache
+def cache_dir() -> Path:
+    """``$COALENV_CACHE_DIR``, else ``$XDG_CACHE_HOME/coalenv``, else ``~/.cache/coalenv``."""
+    env = os.environ.get("COALENV_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "coalenv"
+
+
+def cache_path(config: PlatoonConfig, options: DesignOptions) -> Path:
+    return cache_dir() / f"gains-{fingerprint(config, options)}.npz"
+
+
+def design_table(
+    config: PlatoonConfig, options: DesignOptions | None = None, progress: bool = False
+) -> GainTable:
+    """Design a fresh table (no cache).  Stops if the all-links topology fails."""
+    options = options or DesignOptions()
+    t0 = time.perf_counter()
+    gains, dropped = design_all(config, options, progress=progress)
+    full = n_topologies(config) - 1
+    if full in dropped:
+        raise DesignError(
+            f"the topology with every link on (mask {full}) failed, so Assumption 1 "
+            f"cannot be met: {dropped[full]}"
+        )
+    return GainTable(config, options, gains, dropped, time.perf_counter() - t0)
+
+
+def design_gains(
+    config: PlatoonConfig | None = None,
+    options: DesignOptions | None = None,
+    *,
+    cache: bool = True,
+    progress: bool = False,
+) -> GainTable:
+    """The certified gain table of ``config``: shipped, cached or freshly designed."""
+    config = config or PlatoonConfig.paper()
+    options = options or DesignOptions()
+    fp = fingerprint(config, options)
+    if SHIPPED_PATH.exists():
+        try:
+            with np.load(SHIPPED_PATH, allow_pickle=False) as z:
+                shipped_fp = json.loads(bytes(z["meta"]).decode())["fingerprint"]
+        except Exception:  # a broken shipped file is reported by load() below
+            shipped_fp = fp
+        if shipped_fp == fp:
+            table = GainTable.load(SHIPPED_PATH, config, options)
+            table.source = "shipped"
+            return table
+    if cache:
+        path = cache_path(config, options)
+        if path.exists():
+            try:
+                table = GainTable.load(path, config, options)
+                table.source = "cache"
+                return table
+            except GainTableError as exc:
+                warnings.warn(f"rebuilding the cached gain table: {exc}", stacklevel=2)
+        table = design_table(config, options, progress=progress)
+        try:
+            table.save(path)
+        except OSError as exc:  # a read-only cache is not fatal
+            warnings.warn(f"could not write the gain cache {path}: {exc}", stacklevel=2)
+        return table
+    return design_table(config, options, progress=progress)
+
+
+__all__ = [
+    "GainTable",
+    "GainTableError",
+    "cache_dir",
+    "cache_path",
+    "design_gains",
+    "design_table",
+]
