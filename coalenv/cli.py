@@ -1,0 +1,137 @@
+"""The ``coalenv`` console command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from .config import DesignOptions, PlatoonConfig
+
+
+def _load_config(path: str | None) -> PlatoonConfig:
+    return PlatoonConfig.paper() if path is None else PlatoonConfig.from_file(path)
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    from .gains import design_table
+
+    config = _load_config(args.config)
+    options = DesignOptions(processes=args.processes)
+    table = design_table(config, options, progress=not args.no_progress)
+    print(table.report())
+    if args.out:
+        path = table.save(args.out)
+        print(f"wrote {path}")
+    if args.json:
+        payload = {
+            "fingerprint": table.fingerprint,
+            "design_time_s": table.design_time,
+            "topologies": {
+                str(m): {"status": g.status, "margins": g.margins, "beta": g.beta, "sigma": g.sigma,
+                         "time_s": g.time}
+                for m, g in table.items()
+            },
+            "dropped": {str(m): r for m, r in table.dropped.items()},
+        }
+        _write_json(args.json, payload)
+    return 0
+
+
+def _write_json(path: str, payload: dict) -> None:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(payload, indent=2) + "\n")
+    print(f"wrote {p}")
+
+
+def reproduce_summary(results: dict, horizon_steps: int) -> dict:
+    """The JSON document of ``coalenv reproduce``."""
+    return {
+        "horizon_steps": int(horizon_steps),
+        "schemes": {name: tr.summary() for name, tr in results.items()},
+    }
+
+
+def format_reproduction(summary: dict, config: PlatoonConfig) -> str:
+    from .experiment import PAPER_RESULTS, check_paper_targets
+    from .topology import paper_name
+
+    lines = [
+        f"paper experiment, horizon {summary['horizon_steps']} steps "
+        f"({summary['horizon_steps'] * config.ts:g} s)",
+        f"{'scheme':<14} {'J_x':>10} {'paper':>9} {'J_e':>8} {'paper':>8} {'comm':>9} {'links':>6}",
+    ]
+    for name, s in summary["schemes"].items():
+        pr = PAPER_RESULTS[name]
+        lines.append(
+            f"{name:<14} {s['J_x']:>10.4g} {pr['J_x']:>9.3g} {s['J_e']:>8.2f} {pr['J_e']:>8.2f} "
+            f"{s['comm']:>9.1f} {s['links_mean']:>6.2f}"
+        )
+    seq = " ".join(paper_name(m, config) for m in summary["schemes"]["coalitional"]["topologies"])
+    lines.append(f"coalitional topology sequence (one per {config.period_steps * config.ts:g} s): {seq}")
+    lines.append("paper-match targets:")
+    for label, (ok, value) in check_paper_targets(summary).items():
+        lines.append(f"  [{'ok' if ok else 'MISS'}] {label}: {value}")
+    return "\n".join(lines)
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from .experiment import reproduce
+    from .gains import GainTable, design_gains
+
+    t0 = time.perf_counter()
+    config = _load_config(args.config)
+    table = GainTable.load(args.table, config) if args.table else design_gains(config, progress=True)
+    results = reproduce(table, horizon_s=args.horizon)
+    steps = len(results["coalitional"].t)
+    summary = reproduce_summary(results, steps)
+    print(f"gain table: {table.source} ({len(table)} certified topologies)")
+    print(format_reproduction(summary, config))
+    if args.json:
+        _write_json(args.json, summary)
+    if args.plots:
+        from .plotting import plot_reproduction
+
+        for p in plot_reproduction(results, args.plots, config):
+            print(f"wrote {p}")
+    print(f"done in {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="coalenv", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("design", help="design and certify the gain table of a config")
+    d.add_argument("--config", help="PlatoonConfig as .json/.yml (default: the paper's)")
+    d.add_argument("--out", help="write the table to this .npz")
+    d.add_argument("--json", help="write the design report as JSON")
+    d.add_argument("--processes", type=int, default=DesignOptions().processes)
+    d.add_argument("--no-progress", action="store_true")
+    d.set_defaults(func=cmd_design)
+
+    r = sub.add_parser("reproduce", help="the paper's experiment: table, JSON and figures")
+    r.add_argument("--json", help="write the results as JSON")
+    r.add_argument("--plots", help="write the four figures (PNG) to this folder")
+    r.add_argument("--horizon", type=float, default=20.0, help="horizon in seconds (default 20)")
+    r.add_argument("--config", help="PlatoonConfig as .json/.yml (N must be 4)")
+    r.add_argument("--table", help="use this gain-table .npz instead of the shipped/cached one")
+    r.set_defaults(func=cmd_reproduce)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, RuntimeError, OSError) as exc:
+        print(f"coalenv {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,106 @@
+"""The observation every policy decides from: what the agents know at a decision.
+
+After the network-wide share (Assumption 4) every agent knows the stacked
+estimate ``x̂``, the inputs ``u``, the ellipsoid bound ``ρ`` on the
+estimation error, the current topology and the time.  The flat float64
+vector is laid out as
+
+==============  ========  ==========================================
+slice           length    content
+==============  ========  ==========================================
+``xhat``        3N        ``x̂ · 2^-2``
+``u``           N         ``u · 2^-3``
+``rho``         1         ``ρ · 2^-8``
+``log_rho``     1         ``ln(ρ + 1e-12) / 16``
+``topology``    L         link bits of the current topology (0/1)
+``time``        1         ``k / horizon_steps``
+``x`` (opt.)    3N        true state ``x · 2^-2`` (privileged, ablations)
+==============  ========  ==========================================
+
+The scales are powers of two, so `ObservationLayout.decode` returns
+bit-for-bit the values that were encoded: a policy that decodes them
+decides exactly as one handed the raw values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import PlatoonConfig
+
+X_SCALE = 2.0**-2
+U_SCALE = 2.0**-3
+RHO_SCALE = 2.0**-8
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Slices and scales of the flat observation vector."""
+
+    n_cars: int
+    n_links: int
+    horizon_steps: int
+    privileged: bool = False
+
+    @classmethod
+    def for_config(cls, config: PlatoonConfig, horizon_steps: int, privileged: bool = False):
+        return cls(config.n_cars, config.n_links, int(horizon_steps), privileged)
+
+    @property
+    def slices(self) -> dict[str, slice]:
+        nx, nu, nl = 3 * self.n_cars, self.n_cars, self.n_links
+        out = {}
+        i = 0
+        for name, k in (("xhat", nx), ("u", nu), ("rho", 1), ("log_rho", 1), ("topology", nl), ("time", 1)):
+            out[name] = slice(i, i + k)
+            i += k
+        if self.privileged:
+            out["x"] = slice(i, i + nx)
+        return out
+
+    @property
+    def size(self) -> int:
+        return max(s.stop for s in self.slices.values())
+
+    def encode(
+        self,
+        xhat: np.ndarray,
+        u: np.ndarray,
+        rho: float,
+        topology: int,
+        k: int,
+        x: np.ndarray | None = None,
+    ) -> np.ndarray:
+        s = self.slices
+        obs = np.zeros(self.size)
+        obs[s["xhat"]] = np.asarray(xhat) * X_SCALE
+        obs[s["u"]] = np.asarray(u) * U_SCALE
+        obs[s["rho"]] = rho * RHO_SCALE
+        obs[s["log_rho"]] = np.log(max(rho, 0.0) + 1e-12) / 16.0
+        obs[s["topology"]] = [(int(topology) >> b) & 1 for b in range(self.n_links)]
+        obs[s["time"]] = k / self.horizon_steps
+        if self.privileged:
+            if x is None:
+                raise ValueError("a privileged layout needs the true state x")
+            obs[s["x"]] = np.asarray(x) * X_SCALE
+        return obs
+
+    def decode(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """Unscaled fields; works on one ``(size,)`` or a batch ``(n, size)``."""
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.shape[-1] != self.size:
+            raise ValueError(
+                f"observation: expected last dimension {self.size} but found shape {obs.shape}"
+            )
+        s = self.slices
+        bits = np.rint(obs[..., s["topology"]]).astype(np.int64)
+        weights = 1 << np.arange(self.n_links, dtype=np.int64)
+        return {
+            "xhat": obs[..., s["xhat"]] / X_SCALE,
+            "u": obs[..., s["u"]] / U_SCALE,
+            "rho": obs[..., s["rho"].start] / RHO_SCALE,
+            "topology": (bits * weights).sum(axis=-1),
+            "k": obs[..., s["time"].start] * self.horizon_steps,
+        }
