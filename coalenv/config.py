@@ -323,8 +323,11 @@ DESIGN_FIELDS = (
 
 def fingerprint(config: PlatoonConfig, options: DesignOptions) -> str:
     """A hash of everything that changes a designed gain table."""
+    from .lmi import DEFAULT_SETTINGS, FALLBACK_SETTINGS
+
     cfg = config.to_dict()
     payload = {
+        "solver": {"clarabel": DEFAULT_SETTINGS, "fallbacks": list(FALLBACK_SETTINGS)},
         "design_version": DESIGN_VERSION,
         "config": {k: cfg[k] for k in DESIGN_FIELDS},
         "options": options.solver_dict(),

@@ -162,7 +162,26 @@ class Problem:
         self._objective = f
 
     # ---------------------------------------------------------------- solve
-    def solve(self, tol: float = 1e-9, max_iter: int = 200) -> SolveResult:
+    def solve(self, tol: float = 1e-9, max_iter: int = 200, **overrides: object) -> SolveResult:
+        """Solve with Clarabel; on a status `status_ok` rejects, retry once per fallback.
+
+        The fallbacks (`FALLBACK_SETTINGS`) change only how Clarabel factors
+        the problem, never the problem; the status string then records every
+        try, e.g. ``"NumericalError -> Solved"``.
+        """
+        res = self._solve_once(tol, max_iter, overrides)
+        tries = [res.status]
+        total = res.time
+        for fb in FALLBACK_SETTINGS:
+            if res.ok:
+                break
+            res = self._solve_once(tol, max_iter, {**overrides, **fb})
+            tries.append(res.status)
+            total += res.time
+        status = " -> ".join(tries)
+        return SolveResult(status=status, x=res.x, time=total, iterations=res.iterations)
+
+    def _solve_once(self, tol: float, max_iter: int, overrides: dict) -> SolveResult:
         import clarabel
 
         nv = self.n_vars
@@ -196,6 +215,8 @@ class Problem:
         settings.tol_gap_rel = tol
         settings.tol_feas = tol
         settings.max_threads = 1
+        for key, val in {**DEFAULT_SETTINGS, **overrides}.items():
+            setattr(settings, key, val)
         t0 = time.perf_counter()
         solver = clarabel.DefaultSolver(sp.csc_matrix((nv, nv)), q, a_mat, b, cones, settings)
         sol = solver.solve()
@@ -203,6 +224,17 @@ class Problem:
         status = str(sol.status)
         x = np.array(sol.x, dtype=float)
         return SolveResult(status=status, x=x, time=elapsed, iterations=int(sol.iterations))
+
+
+#: Clarabel settings used for every design solve (measured, docs/choices.md):
+#: a static regularisation of 1e-7 instead of 1e-8 lets the chordal
+#: decomposition solve structured analysis LMIs that otherwise stop with
+#: NumericalError.
+DEFAULT_SETTINGS: dict[str, object] = {"static_regularization_constant": 1e-7}
+#: Tried in order when a solve ends with a status `status_ok` rejects.
+FALLBACK_SETTINGS: tuple[dict[str, object], ...] = (
+    {"chordal_decomposition_enable": False},
+)
 
 
 def _triu_colwise(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -255,7 +287,8 @@ class SolveResult:
 
     @property
     def ok(self) -> bool:
-        return status_ok(self.status)
+        """Whether the last try's status is accepted (see `status_ok`)."""
+        return status_ok(self.status.split(" -> ")[-1])
 
 
 def status_ok(status: str) -> bool:

@@ -1,0 +1,176 @@
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+import scipy.linalg as sl
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from coalenv import DesignOptions, PlatoonConfig
+from coalenv.closedloop import closed_loop_matrix, masked_plant
+from coalenv.design import (
+    DesignError,
+    VerificationError,
+    _controller_matrices,
+    design_all,
+    design_topology,
+    verify_topology,
+)
+from coalenv.gains import design_table
+from coalenv.model import plant
+from coalenv.topology import masks, n_topologies
+
+SERIAL = DesignOptions(processes=1)
+
+
+@pytest.fixture(scope="module")
+def one_car():
+    cfg = PlatoonConfig(n_cars=1)
+    return cfg, design_topology(cfg, 0, SERIAL)
+
+
+def test_one_car_controller_is_the_riccati_optimum(one_car):
+    """With no structure, max trace(W) gives the LQR certificate of the z-system."""
+    cfg, g = one_car
+    az, bz = _controller_matrices(plant(cfg))
+    q = np.diag([1.0, 1.0, 1.0, 0.1])
+    p_are = sl.solve_discrete_are(az, bz, q, 1e-10 * np.eye(1))
+    k_are = -np.linalg.solve(bz.T @ p_are @ bz, bz.T @ p_are @ az)
+    assert np.linalg.norm(g.Pz - p_are) / np.linalg.norm(p_are) < 1e-4
+    np.testing.assert_allclose(np.hstack([g.Kx, g.Ku]), k_are, rtol=1e-4, atol=1e-4)
+
+
+def test_one_car_analysis_is_the_lyapunov_solution(one_car):
+    """min trace P s.t. 𝔸ᵀP𝔸 - P ⪯ -(1+m)Q is (1+m) times the Lyapunov solution."""
+    cfg, g = one_car
+    p = plant(cfg)
+    mk = masks(0, cfg)
+    a_l, b_l = masked_plant(p, mk["A"], mk["B"])
+    amat = closed_loop_matrix(p, a_l, b_l, g.Kx, g.Ku, g.L)
+    q = np.diag([1.0] * 3 + [0.1] + [0.1] * 3)
+    p_lyap = sl.solve_discrete_lyapunov(amat.T, q) * (1 + SERIAL.analysis_margin)
+    assert np.linalg.norm(g.P - p_lyap) / np.linalg.norm(p_lyap) < 1e-5
+
+
+def test_one_car_observer_has_no_coupling(one_car):
+    _, g = one_car
+    assert 0.0 < g.beta < 1.0
+    assert g.sigma == pytest.approx(0.0, abs=1e-7)  # E = 0 for a single car
+
+
+@pytest.fixture(scope="module")
+def two_car():
+    cfg = PlatoonConfig(n_cars=2)
+    gains, dropped = design_all(cfg, SERIAL)
+    assert not dropped
+    return cfg, gains
+
+
+def test_two_car_structure_costs_performance(two_car):
+    """Feasible-set inclusion: structured W has no larger trace; coupling costs σ."""
+    _, g = two_car
+    w_dec = np.trace(np.linalg.inv(g[0].Pz))
+    w_cen = np.trace(np.linalg.inv(g[1].Pz))
+    assert w_dec <= w_cen * (1 + 1e-7)
+    obj = {m: g[m].sigma + SERIAL.epsilon * g[m].beta for m in (0, 1)}
+    assert obj[1] <= obj[0] + 1e-9
+    assert g[0].sigma > 1e-6 and g[1].sigma < 1e-7
+    # the decentralized gains really are decentralized
+    assert np.all(g[0].Kx[0, 3:] == 0) and np.all(g[0].Kx[1, :3] == 0)
+    assert np.all(g[0].L[:3, 2:] == 0) and np.all(g[0].L[3:, :2] == 0)
+    assert np.all(g[0].P[:3, 3:6] == 0)
+
+
+@st.composite
+def random_graph_topology(draw):
+    n = draw(st.integers(2, 3))
+    pairs = list(itertools.combinations(range(1, n + 1), 2))
+    links = draw(st.lists(st.sampled_from(pairs), unique=True, min_size=1, max_size=len(pairs)))
+    cfg = PlatoonConfig(n_cars=n, links=links)
+    return cfg, draw(st.integers(0, n_topologies(cfg) - 1))
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(random_graph_topology())
+def test_gains_are_in_M_lambda_for_random_graphs(ct):
+    cfg, mask = ct
+    g = design_topology(cfg, mask, SERIAL)
+    assert not isinstance(g, str), g
+    mk = masks(mask, cfg)
+    for name in ("Kx", "Ku", "L", "P"):
+        assert np.all(getattr(g, name)[~mk[name]] == 0.0), name
+    assert min(g.margins.values()) > 0
+
+
+def _perturbed(g, **changes):
+    return dataclasses.replace(g, **changes)
+
+
+def test_verification_catches_perturbed_gains(paper_table):
+    cfg = paper_table.config
+    g = paper_table[0]
+    verify_topology(cfg, g)  # the original passes
+    kx = g.Kx.copy()
+    kx[0, 5] = 1e-6  # car 1 gain on car 2's acceleration: outside M_Λ0
+    with pytest.raises(VerificationError, match="Kx: entries outside M_Λ"):
+        verify_topology(cfg, _perturbed(g, Kx=kx))
+    with pytest.raises(VerificationError, match="analysis|controller"):
+        verify_topology(cfg, _perturbed(g, Kx=g.Kx * 1.05))
+    ll = g.L.copy()
+    ll[2, 1] += 0.5  # structured, but breaks the observer LMI
+    with pytest.raises(VerificationError, match="observer|analysis"):
+        verify_topology(cfg, _perturbed(g, L=ll))
+    with pytest.raises(VerificationError, match=r"beta: expected a value in \(0, 1\)"):
+        verify_topology(cfg, _perturbed(g, beta=1.0))
+    with pytest.raises(VerificationError, match="sigma"):
+        verify_topology(cfg, _perturbed(g, sigma=-1e-6))
+    with pytest.raises(VerificationError, match="analysis"):
+        verify_topology(cfg, _perturbed(g, P=g.P * 0.99))
+    bad = g.P.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(VerificationError, match="not finite"):
+        verify_topology(cfg, _perturbed(g, P=bad))
+
+
+def test_shipped_table_is_reproduced_by_a_fresh_design(paper_table):
+    fresh = design_table(PlatoonConfig.paper(), SERIAL)
+    assert fresh.fingerprint == paper_table.fingerprint
+    assert fresh.masks == paper_table.masks == list(range(8))
+    for m, g in fresh.items():
+        s = paper_table[m]
+        for name in ("Kx", "Ku", "L", "P"):
+            a, b = getattr(g, name), getattr(s, name)
+            assert np.linalg.norm(a - b) <= 1e-5 * np.linalg.norm(b), (m, name)
+        assert g.beta == pytest.approx(s.beta, rel=1e-6)
+        assert g.sigma == pytest.approx(s.sigma, rel=1e-4, abs=1e-9)
+
+
+def test_solver_failure_drops_topologies_and_stops_at_assumption_1():
+    cfg = PlatoonConfig(n_cars=2)
+    opt = DesignOptions(processes=1, max_iter=1)
+    gains, dropped = design_all(cfg, opt)
+    assert not gains and set(dropped) == {0, 1}
+    assert all("solver status MaxIterations" in r for r in dropped.values())
+    with pytest.raises(DesignError, match="Assumption 1"):
+        design_table(cfg, opt)
+
+
+def test_missing_solver_is_reported(monkeypatch):
+    import coalenv.lmi
+
+    def boom(self, *a, **k):
+        raise ImportError("No module named 'clarabel'")
+
+    monkeypatch.setattr(coalenv.lmi.Problem, "solve", boom)
+    gains, dropped = design_all(PlatoonConfig(n_cars=2), SERIAL, topologies=[0])
+    assert "ImportError" in dropped[0] and "clarabel" in dropped[0]
+
+
+def test_parallel_design_equals_serial():
+    cfg = PlatoonConfig(n_cars=2)
+    ser, _ = design_all(cfg, SERIAL)
+    par, _ = design_all(cfg, DesignOptions(processes=2))
+    for m in ser:
+        np.testing.assert_array_equal(ser[m].Kx, par[m].Kx)
+        np.testing.assert_array_equal(ser[m].P, par[m].P)
