@@ -71,8 +71,10 @@ class _Policy:
         single = obs.ndim == 1
         batch = obs[None, :] if single else obs
         if batch.ndim != 2:
-            raise ValueError(f"observation: expected shape ({self.layout.size},) or (n, {self.layout.size})"
-                             f" but found {obs.shape}")
+            raise ValueError(
+                f"observation: expected shape ({self.layout.size},) or (n, {self.layout.size})"
+                f" but found {obs.shape}"
+            )
         fields = self.layout.decode(batch)
         masks = np.array([self._decide(fields, i) for i in range(batch.shape[0])], dtype=np.int64)
         actions = self._format(masks)
@@ -87,9 +89,7 @@ class LMISwitcher(_Policy):
     Ties keep the current topology.
     """
 
-    def __init__(
-        self, table: GainTable, layout: ObservationLayout, action_format: str = "discrete"
-    ) -> None:
+    def __init__(self, table: GainTable, layout: ObservationLayout, action_format: str = "discrete") -> None:
         super().__init__(table.config, layout, action_format)
         self.table = table
         self.rule = SwitchingRule(table)

@@ -30,8 +30,13 @@ def cmd_design(args: argparse.Namespace) -> int:
             "fingerprint": table.fingerprint,
             "design_time_s": table.design_time,
             "topologies": {
-                str(m): {"status": g.status, "margins": g.margins, "beta": g.beta, "sigma": g.sigma,
-                         "time_s": g.time}
+                str(m): {
+                    "status": g.status,
+                    "margins": g.margins,
+                    "beta": g.beta,
+                    "sigma": g.sigma,
+                    "time_s": g.time,
+                }
                 for m, g in table.items()
             },
             "dropped": {str(m): r for m, r in table.dropped.items()},

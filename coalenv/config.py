@@ -59,8 +59,10 @@ def _nonneg(name: str, value: Any) -> float:
 
 
 def _int_at_least(name: str, value: Any, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int,)) and not (
-        isinstance(value, float) and value.is_integer()
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int,))
+        and not (isinstance(value, float) and value.is_integer())
     ):
         raise ConfigError(f"{name}: expected an integer >= {low} but found {value!r}")
     v = int(value)
@@ -73,9 +75,7 @@ def _check_keys(cls: type, data: Mapping[str, Any]) -> None:
     valid = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(data) - set(valid))
     if unknown:
-        raise ConfigError(
-            f"{cls.__name__}: unknown key(s) {unknown}; valid keys are {valid}"
-        )
+        raise ConfigError(f"{cls.__name__}: unknown key(s) {unknown}; valid keys are {valid}")
 
 
 def chain_links(n_cars: int) -> tuple[tuple[int, int], ...]:
@@ -134,9 +134,7 @@ class PlatoonConfig:
         else:
             taus = tuple(tau)  # type: ignore[arg-type]
             if len(taus) != n:
-                raise ConfigError(
-                    f"tau: expected a scalar or {n} values (one per car) but found {len(taus)}"
-                )
+                raise ConfigError(f"tau: expected a scalar or {n} values (one per car) but found {len(taus)}")
         taus = tuple(_positive(f"tau[{i}]", t) for i, t in enumerate(taus))
         set_(self, "tau", taus)
         set_(self, "headway", _nonneg("headway", self.headway))
@@ -233,9 +231,7 @@ def _validate_links(links: Sequence[Sequence[int]] | None, n: int) -> tuple[tupl
         i, j = (_int_at_least(f"links[{k}]", v, 1) for v in p)
         for v in (i, j):
             if v > n:
-                raise ConfigError(
-                    f"links[{k}]: car {v} does not exist; cars are numbered 1..{n}"
-                )
+                raise ConfigError(f"links[{k}]: car {v} does not exist; cars are numbered 1..{n}")
         if i == j:
             raise ConfigError(f"links[{k}]: a link from car {i} to itself is not allowed")
         key = frozenset((i, j))

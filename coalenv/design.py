@@ -28,7 +28,7 @@ import numpy as np
 
 from .closedloop import closed_loop_matrix, masked_plant
 from .config import DesignOptions, PlatoonConfig
-from .lmi import Problem, status_ok
+from .lmi import Problem
 from .model import Plant, observer_matrix, plant
 from .topology import masks as topology_masks
 from .topology import n_topologies
@@ -89,9 +89,7 @@ def _q_diag(config: PlatoonConfig, with_e: bool) -> np.ndarray:
     return np.concatenate(parts)
 
 
-def observer_vertices(
-    config: PlatoonConfig, e_mat: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def observer_vertices(config: PlatoonConfig, e_mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The vertices of ``V_o`` that matter for ``E ω``, and ``E ω`` at each.
 
     Only the nonzero columns of ``E = [A_R, B_R]`` enter, and ``ω`` and
@@ -100,8 +98,10 @@ def observer_vertices(
     Returns ``(omega (V, 4N), e_omega (V, 3N))``.
     """
     bounds = np.concatenate(
-        [np.tile(np.array(config.omega_bound_state), config.n_cars),
-         np.full(config.n_u, config.omega_bound_input)]
+        [
+            np.tile(np.array(config.omega_bound_state), config.n_cars),
+            np.full(config.n_u, config.omega_bound_input),
+        ]
     )
     cols = np.flatnonzero(np.any(e_mat != 0.0, axis=0))
     if cols.size == 0:
@@ -213,9 +213,7 @@ def design_observer(config: PlatoonConfig, mask: int, options: DesignOptions):
     return res.status, gain_l, float(beta_v.value(res.x)[0, 0]), float(sigma_v.value(res.x)[0, 0]), res.time
 
 
-def design_analysis(
-    config: PlatoonConfig, mask: int, kx, ku, gain_l, options: DesignOptions
-):
+def design_analysis(config: PlatoonConfig, mask: int, kx, ku, gain_l, options: DesignOptions):
     """Analysis LMI.  Returns ``(status, P (7N, 7N) unscaled, time)``."""
     p = plant(config)
     mk = topology_masks(mask, config)
@@ -282,7 +280,9 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
     e_mat = np.hstack([p.A - a_lam, p.B - b_lam])
     _, e_omega = observer_vertices(config, e_mat)
     pbold = observer_matrix(config)
-    obs = min(_rel_min_eig(m) for m in _observer_lmi(pbold, a_lam, pbold @ g.L, p.C, e_omega, g.beta, g.sigma))
+    obs = min(
+        _rel_min_eig(m) for m in _observer_lmi(pbold, a_lam, pbold @ g.L, p.C, e_omega, g.beta, g.sigma)
+    )
     margins["observer"] = obs
     if obs < -OBSERVER_TOL:
         raise VerificationError(f"observer: Theorem 2 LMI violated (relative λ_min {obs:.3g})")
@@ -293,9 +293,7 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
     lmax = float(np.linalg.eigvalsh(0.5 * (lyap + lyap.T))[-1])
     margins["analysis"] = -lmax / float(qd.min())
     if lmax >= 0.0:
-        raise VerificationError(
-            f"analysis: 𝔸ᵀP𝔸 - P + Q_Λ is not negative definite (λ_max {lmax:.3g})"
-        )
+        raise VerificationError(f"analysis: 𝔸ᵀP𝔸 - P + Q_Λ is not negative definite (λ_max {lmax:.3g})")
     pmin = float(np.linalg.eigvalsh(g.P)[0])
     if pmin <= 0.0:
         raise VerificationError(f"analysis: P is not positive definite (λ_min {pmin:.3g})")

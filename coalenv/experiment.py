@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .closedloop import cost_weights, masked_plant, rho_after, simulate_steps
+from .closedloop import cost_weights, masked_plant, simulate_steps
 from .config import PAPER_ACCEL_ERROR, PAPER_X0, PlatoonConfig
 from .gains import GainTable
 from .model import observer_matrix, plant
@@ -65,7 +65,9 @@ class Trajectory:
     @property
     def links_mean(self) -> float:
         """Mean number of links on, weighted by plant steps."""
-        steps = [min(self.period_steps, len(self.t) - i * self.period_steps) for i in range(len(self.topologies))]
+        steps = [
+            min(self.period_steps, len(self.t) - i * self.period_steps) for i in range(len(self.topologies))
+        ]
         return float(np.average([n_links_on(m) for m in self.topologies], weights=steps))
 
     def summary(self) -> dict:

@@ -145,8 +145,12 @@ class GainTable:
         except FileNotFoundError:
             raise GainTableError(f"{path}: no such gain-table file") from None
         except (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as exc:
-            raise GainTableError(f"{path}: corrupt or truncated gain table ({type(exc).__name__}: {exc})") from None
-        table = cls(file_cfg, file_opt, dict(sorted(gains.items())), dropped, meta.get("design_time", 0.0), str(path))
+            raise GainTableError(
+                f"{path}: corrupt or truncated gain table ({type(exc).__name__}: {exc})"
+            ) from None
+        table = cls(
+            file_cfg, file_opt, dict(sorted(gains.items())), dropped, meta.get("design_time", 0.0), str(path)
+        )
         if meta.get("fingerprint") != table.fingerprint:
             raise GainTableError(f"{path}: stored fingerprint does not match its own contents")
         if config is not None:
@@ -188,7 +192,9 @@ class GainTable:
                     f"{m['radius']:>9.2e} {g.beta:>7.4f} {g.sigma:>10.3e} {g.time:>5.2f}s"
                 )
             else:
-                lines.append(f"{mask:>5} {name:>6} {n_links_on(mask):>5} DROPPED: {self.dropped.get(mask, '?')}")
+                lines.append(
+                    f"{mask:>5} {name:>6} {n_links_on(mask):>5} DROPPED: {self.dropped.get(mask, '?')}"
+                )
         lines.append(f"total design time {self.design_time:.2f} s")
         return "\n".join(lines)
 

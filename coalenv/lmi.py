@@ -232,9 +232,7 @@ class Problem:
 #: NumericalError.
 DEFAULT_SETTINGS: dict[str, object] = {"static_regularization_constant": 1e-7}
 #: Tried in order when a solve ends with a status `status_ok` rejects.
-FALLBACK_SETTINGS: tuple[dict[str, object], ...] = (
-    {"chordal_decomposition_enable": False},
-)
+FALLBACK_SETTINGS: tuple[dict[str, object], ...] = ({"chordal_decomposition_enable": False},)
 
 
 def _triu_colwise(n: int) -> tuple[np.ndarray, np.ndarray]:

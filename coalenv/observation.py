@@ -91,9 +91,7 @@ class ObservationLayout:
         """Unscaled fields; works on one ``(size,)`` or a batch ``(n, size)``."""
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape[-1] != self.size:
-            raise ValueError(
-                f"observation: expected last dimension {self.size} but found shape {obs.shape}"
-            )
+            raise ValueError(f"observation: expected last dimension {self.size} but found shape {obs.shape}")
         s = self.slices
         bits = np.rint(obs[..., s["topology"]]).astype(np.int64)
         weights = 1 << np.arange(self.n_links, dtype=np.int64)

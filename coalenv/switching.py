@@ -66,9 +66,7 @@ class SwitchingRule:
         self._p = p
         self._pm = p @ m_sel  # (K, nξ, nx)
         self._h = np.einsum("ij,kjl->kil", m_sel.T, self._pm)  # Mᵀ P M, (K, nx, nx)
-        self.comm = np.array(
-            [cfg.kappa_steps * cfg.link_cost * n_links_on(int(m)) for m in self.masks]
-        )
+        self.comm = np.array([cfg.kappa_steps * cfg.link_cost * n_links_on(int(m)) for m in self.masks])
         self._d = np.sqrt(np.diag(np.linalg.inv(observer_matrix(cfg))))
         n1 = nx // 2
         self._n1 = n1

@@ -1,0 +1,74 @@
+import numpy as np
+import pytest
+
+from coalenv.closedloop import (
+    PeriodJump,
+    closed_loop_matrix,
+    cost_weights,
+    masked_plant,
+    rho_after,
+    simulate_steps,
+)
+from coalenv.model import plant
+from coalenv.topology import masks
+
+
+@pytest.mark.parametrize("mask", range(8))
+def test_closed_form_jump_equals_step_loop(paper_table, rng, mask):
+    cfg = paper_table.config
+    p = plant(cfg)
+    g = paper_table[mask]
+    mk = masks(mask, cfg)
+    a_l, b_l = masked_plant(p, mk["A"], mk["B"])
+    wx, we = cost_weights(cfg)
+    amat = closed_loop_matrix(p, a_l, b_l, g.Kx, g.Ku, g.L)
+    jump = PeriodJump.build(amat, cfg.period_steps, wx, we)
+    x = rng.normal(scale=3.0, size=12)
+    u = rng.normal(size=4)
+    xhat = x + rng.normal(size=12)
+    out = simulate_steps(p, a_l, b_l, g.Kx, g.Ku, g.L, x, u, xhat, cfg.period_steps, wx, we)
+    xi_T, jx, je = jump.step(np.concatenate([x, u, xhat - x]))
+    step_xi = np.concatenate([out["x"], out["u"], out["xhat"] - out["x"]])
+    assert np.linalg.norm(xi_T - step_xi) <= 1e-9 * np.linalg.norm(step_xi)
+    assert jx == pytest.approx(out["J_x"], rel=1e-9)
+    assert je == pytest.approx(out["J_e"], rel=1e-9)
+
+
+def test_one_step_matches_the_matrix(paper_table, rng):
+    """The step loop is the plant/observer/controller; 𝔸 is its ξ form."""
+    cfg = paper_table.config
+    p = plant(cfg)
+    g = paper_table[5]
+    mk = masks(5, cfg)
+    a_l, b_l = masked_plant(p, mk["A"], mk["B"])
+    wx, we = cost_weights(cfg)
+    x, u, xhat = rng.normal(size=12), rng.normal(size=4), rng.normal(size=12)
+    out = simulate_steps(p, a_l, b_l, g.Kx, g.Ku, g.L, x, u, xhat, 1, wx, we)
+    # independent one-step recomputation from the paper's equations
+    u1 = g.Kx @ xhat + g.Ku @ u
+    xhat1 = a_l @ xhat + b_l @ u + g.L @ (p.C @ x - p.C @ xhat)
+    x1 = p.A @ x + p.B @ u
+    np.testing.assert_allclose(out["u"], u1, rtol=1e-14)
+    np.testing.assert_allclose(out["xhat"], xhat1, rtol=1e-14)
+    xi1 = closed_loop_matrix(p, a_l, b_l, g.Kx, g.Ku, g.L) @ np.concatenate([x, u, xhat - x])
+    np.testing.assert_allclose(xi1, np.concatenate([x1, u1, xhat1 - x1]), rtol=1e-12, atol=1e-13)
+    e = xhat - x
+    assert out["J_x"] == pytest.approx(x @ x + 0.1 * u @ u, rel=1e-14)
+    assert out["J_e"] == pytest.approx(0.1 * e @ e, rel=1e-14)
+
+
+def test_masked_plant_splits_a(paper_table):
+    cfg = paper_table.config
+    p = plant(cfg)
+    mk = masks(0, cfg)
+    a_l, b_l = masked_plant(p, mk["A"], mk["B"])
+    # A_R only holds car i's dependence on a_{i-1} (column of a_{i-1}), B_R on u_{i-1}
+    a_r, b_r = p.A - a_l, p.B - b_l
+    assert set(np.flatnonzero(np.any(a_r != 0, axis=0))) == {2, 5, 8}
+    assert set(np.flatnonzero(np.any(b_r != 0, axis=0))) == {0, 1, 2}
+
+
+def test_rho_after_closed_form():
+    beta, sigma, rho0, n = 0.8, 0.03, 400.0, 100
+    expect = beta**n * rho0 + sigma * (1 - beta**n) / (1 - beta)
+    assert rho_after(rho0, beta, sigma, n) == pytest.approx(expect, rel=1e-12)
