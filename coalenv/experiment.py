@@ -154,23 +154,51 @@ def fixed_chooser(mask: int) -> Chooser:
     return choose
 
 
-def lmi_chooser(table: GainTable) -> Chooser:
+RHO_MODES = ("active", "per_candidate")
+
+
+def lmi_chooser(table: GainTable, rho_mode: str = "active") -> Chooser:
+    """The paper's switching rule as a chooser.
+
+    ``rho_mode="active"`` (default) scores every candidate with the one bound
+    ``ρ`` that the loop keeps for the active topology.  ``"per_candidate"``
+    follows the paper's pseudo-code literally: each candidate keeps its own
+    ``ρ_Λ``, advanced by ``ρ_Λ ← β_Λ^T ρ_Λ + Σ_i β_Λ^i σ_Λ`` at every
+    decision (including the first) before it is scored.
+    """
+    if rho_mode not in RHO_MODES:
+        raise ValueError(f"rho_mode: expected one of {RHO_MODES} but found {rho_mode!r}")
     rule = SwitchingRule(table)
+    if rho_mode == "active":
 
-    def choose(k, xhat, u, rho, current):  # noqa: ARG001
-        return rule.choose(xhat, u, rho, current)
+        def choose(k, xhat, u, rho, current):  # noqa: ARG001
+            return rule.choose(xhat, u, rho, current)
 
-    return choose
+        return choose
+    T = table.config.period_steps
+    betas = np.array([table[m].beta for m in rule.masks])
+    sigmas = np.array([table[m].sigma for m in rule.masks])
+    state: dict[str, np.ndarray] = {}
+
+    def choose_pc(k, xhat, u, rho, current):  # noqa: ARG001
+        r = state.get("rho", np.full(len(rule.masks), rho))
+        r = betas**T * r + sigmas * (1 - betas**T) / (1 - betas)
+        state["rho"] = r
+        return rule.choose(xhat, u, r, current)
+
+    return choose_pc
 
 
-def reproduce(table: GainTable, horizon_s: float = PAPER_HORIZON_S) -> dict[str, Trajectory]:
+def reproduce(
+    table: GainTable, horizon_s: float = PAPER_HORIZON_S, rho_mode: str = "active"
+) -> dict[str, Trajectory]:
     """Run the three schemes of the paper from its initial condition."""
     cfg = table.config
     x0, xhat0 = paper_initial_condition(cfg)
     steps = int(round(horizon_s / cfg.ts))
     full = n_topologies(cfg) - 1
     return {
-        "coalitional": run_closed_loop(table, lmi_chooser(table), x0, xhat0, steps),
+        "coalitional": run_closed_loop(table, lmi_chooser(table, rho_mode), x0, xhat0, steps),
         "centralized": run_closed_loop(table, fixed_chooser(full), x0, xhat0, steps),
         "decentralized": run_closed_loop(table, fixed_chooser(0), x0, xhat0, steps),
     }

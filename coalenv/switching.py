@@ -75,19 +75,28 @@ class SwitchingRule:
         self._o1 = np.einsum("ai,aj->aij", self._s1, self._s1).reshape(len(self._s1), -1)
         self._o2 = np.einsum("ai,aj->aij", self._s2, self._s2).reshape(len(self._s2), -1)
 
-    def half_widths(self, rho: float) -> np.ndarray:
-        """Half-widths ``sqrt(ρ (𝐏⁻¹)_jj)`` of the box around ``E(𝐏, x̂, ρ)``."""
-        return np.sqrt(max(float(rho), 0.0)) * self._d
+    def half_widths(self, rho: float | np.ndarray) -> np.ndarray:
+        """Half-widths ``sqrt(ρ (𝐏⁻¹)_jj)`` of the box around ``E(𝐏, x̂, ρ)``.
 
-    def worst_case(self, xhat: np.ndarray, u: np.ndarray, rho: float) -> np.ndarray:
-        """``max ξᵀ P_Λ ξ`` over the box vertices, for every topology; shape ``(K,)``."""
+        A scalar ``ρ`` gives shape ``(3N,)``; one ``ρ`` per topology ``(K,)``
+        gives ``(K, 3N)``.
+        """
+        r = np.sqrt(np.maximum(np.asarray(rho, dtype=float), 0.0))
+        return r[..., None] * self._d
+
+    def worst_case(self, xhat: np.ndarray, u: np.ndarray, rho: float | np.ndarray) -> np.ndarray:
+        """``max ξᵀ P_Λ ξ`` over the box vertices, for every topology; shape ``(K,)``.
+
+        ``rho`` is the agents' bound (a scalar), or one bound per topology
+        (shape ``(K,)``, the paper's per-candidate bookkeeping).
+        """
         xi0 = np.concatenate([xhat, u, np.zeros(self.n_x)])
         pxi = self._p @ xi0  # (K, nξ)
         c = pxi @ xi0  # (K,)
         g = np.einsum("kij,i->kj", self._pm, xi0)  # (K, nx)
         hw = self.half_widths(rho)
         gd = g * hw
-        hd = self._h * (hw[:, None] * hw[None, :])
+        hd = self._h * (hw[..., :, None] * hw[..., None, :])
         n1 = self._n1
         k = len(self.masks)
         t1 = 2.0 * gd[:, :n1] @ self._s1.T + hd[:, :n1, :n1].reshape(k, -1) @ self._o1.T
@@ -96,11 +105,11 @@ class SwitchingRule:
         total = cross + t1[:, :, None] + t2[:, None, :]
         return c + total.reshape(k, -1).max(axis=1)
 
-    def costs(self, xhat: np.ndarray, u: np.ndarray, rho: float) -> np.ndarray:
+    def costs(self, xhat: np.ndarray, u: np.ndarray, rho: float | np.ndarray) -> np.ndarray:
         """``r_Λ`` of every topology in ``self.masks``."""
         return self.worst_case(xhat, u, rho) + self.comm
 
-    def choose(self, xhat: np.ndarray, u: np.ndarray, rho: float, current: int) -> int:
+    def choose(self, xhat: np.ndarray, u: np.ndarray, rho: float | np.ndarray, current: int) -> int:
         """The topology with the smallest ``r_Λ``; a tie keeps ``current``."""
         r = self.costs(xhat, u, rho)
         best = int(np.argmin(r))

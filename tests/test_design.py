@@ -174,3 +174,22 @@ def test_parallel_design_equals_serial():
     for m in ser:
         np.testing.assert_array_equal(ser[m].Kx, par[m].Kx)
         np.testing.assert_array_equal(ser[m].P, par[m].P)
+
+
+@pytest.mark.filterwarnings("ignore:Solution may be inaccurate")
+@pytest.mark.parametrize("mask", [0, 1])
+def test_direct_clarabel_matches_a_plain_cvxpy_formulation(two_car, mask):
+    """Two independent formulations of the same three LMIs reach the same optima."""
+    from coalenv.reference_cvxpy import analysis_cvxpy, controller_cvxpy, observer_cvxpy
+
+    cfg, gains = two_car
+    g = gains[mask]
+    c = controller_cvxpy(cfg, mask, SERIAL)
+    o = observer_cvxpy(cfg, mask, SERIAL)
+    a = analysis_cvxpy(cfg, mask, g.Kx, g.Ku, g.L, SERIAL)
+    for r in (c, o, a):
+        assert r["status"] in ("optimal", "optimal_inaccurate")
+    trace_w = np.trace(np.linalg.inv(g.Pz)) * SERIAL.scale
+    assert c["trace_W"] == pytest.approx(trace_w, rel=1e-5)
+    assert o["objective"] == pytest.approx(g.sigma + SERIAL.epsilon * g.beta, rel=1e-5)
+    assert a["trace_P"] == pytest.approx(np.trace(g.P), rel=1e-4)

@@ -82,3 +82,12 @@ def test_box_limit_suggests_ellipsoid(rng):
     cfg = PlatoonConfig(n_cars=7, links=[(1, 2)])
     with pytest.raises(ValueError, match="ellipsoid"):
         SwitchingRule(_fake_table(cfg, rng))
+
+
+def test_per_topology_rho_equals_scalar_calls(paper_table, rng):
+    rule = SwitchingRule(paper_table)
+    xhat, u = rng.normal(size=12), rng.normal(size=4)
+    rhos = rng.uniform(0, 3, size=len(rule.masks))
+    vec = rule.worst_case(xhat, u, rhos)
+    one = [rule.worst_case(xhat, u, r)[i] for i, r in enumerate(rhos)]
+    np.testing.assert_allclose(vec, one, rtol=1e-13)
