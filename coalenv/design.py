@@ -365,9 +365,25 @@ def design_all(
     opt = options.solver_dict()
     opt["processes"] = 1
     jobs = [(config.to_dict(), opt, m) for m in todo]
+    results = None
     if options.processes > 1 and len(todo) > 1:
-        results = _run_parallel(jobs, min(options.processes, len(todo)), bar)
-    else:
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            results = _run_parallel(jobs, min(options.processes, len(todo)), bar)
+        except BrokenProcessPool:
+            import warnings
+
+            warnings.warn(
+                "parallel design failed to start its worker processes (a script that designs "
+                "at import time needs the `if __name__ == '__main__':` guard); designing in "
+                "this process instead",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            bar.close()
+            bar = _progress(len(todo), progress)
+    if results is None:
         results = []
         for job in jobs:
             results.append(_worker(job))

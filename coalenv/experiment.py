@@ -197,6 +197,12 @@ def reproduce(
     x0, xhat0 = paper_initial_condition(cfg)
     steps = int(round(horizon_s / cfg.ts))
     full = n_topologies(cfg) - 1
+    for scheme, mask in (("centralized", full), ("decentralized", 0)):
+        if mask not in table:
+            raise ValueError(
+                f"the {scheme} scheme needs topology {mask}, which the design dropped: "
+                f"{table.dropped.get(mask, 'not designed')}"
+            )
     return {
         "coalitional": run_closed_loop(table, lmi_chooser(table, rho_mode), x0, xhat0, steps),
         "centralized": run_closed_loop(table, fixed_chooser(full), x0, xhat0, steps),

@@ -193,3 +193,21 @@ def test_direct_clarabel_matches_a_plain_cvxpy_formulation(two_car, mask):
     assert c["trace_W"] == pytest.approx(trace_w, rel=1e-5)
     assert o["objective"] == pytest.approx(g.sigma + SERIAL.epsilon * g.beta, rel=1e-5)
     assert a["trace_P"] == pytest.approx(np.trace(g.P), rel=1e-4)
+
+
+def test_unguarded_script_falls_back_to_serial_design(tmp_path):
+    """Spawned workers re-import __main__; without the guard we warn and design serially."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from coalenv import PlatoonConfig, DesignOptions\n"
+        "from coalenv.gains import design_table\n"
+        "t = design_table(PlatoonConfig(n_cars=2), DesignOptions(processes=2))\n"
+        "print('RESULT', sorted(t.masks))\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "RESULT [0, 1]" in out.stdout
+    assert "designing in this process instead" in out.stderr
