@@ -108,7 +108,20 @@ def main() -> None:
     dec = statistics.median(times)
     hw = rule.half_widths(rho)
     bt, _ = median_time(lambda: [worst_case_bruteforce(table[m].P, xhat, u, hw) for m in table.masks], 10)
-    row("LMISwitcher decision, 8 topologies (split enumeration)", dec, "us", "<= 1000 us")
+    row("switching rule, 8 topologies (split enumeration)", dec, "us", "<= 1000 us")
+    from baselines import LMISwitcher
+    from coalenv.observation import ObservationLayout
+
+    layout = ObservationLayout.for_config(cfg, 2000)
+    pol = LMISwitcher(table, layout)
+    obs = layout.encode(xhat, u, rho, 7, 0)
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            pol.predict(obs)
+        times.append((time.perf_counter() - t0) / n)
+    row("LMISwitcher.predict(obs), 8 topologies", statistics.median(times), "us", "<= 1000 us")
     row("plain numpy, 4096 x 28 vertices x 8 topologies", bt, "us", "", f"ratio plain/split {bt / dec:.1f}")
 
     # 4. reproduce end to end (a fresh interpreter each time)

@@ -43,7 +43,7 @@ def kalman_block(q_a: float) -> tuple[tuple[float, ...], ...]:
 
 
 VARIANTS: list[tuple[str, PlatoonConfig, DesignOptions, dict]] = [
-    ("default (𝐏 = I, V_o = ±10 on x / ±20 on u, 20 s, active ρ, scale 1000)", BASE, DesignOptions(), {}),
+    ("default (𝐏 = I, V_o ±15 on a / ±70 on u, 20 s, active ρ, scale 1000)", BASE, DesignOptions(), {}),
     ("ρ per candidate (paper pseudo-code)", BASE, DesignOptions(), {"rho_mode": "per_candidate"}),
     ("horizon 10 s", BASE, DesignOptions(), {"horizon_s": 10.0}),
     ("horizon 30 s", BASE, DesignOptions(), {"horizon_s": 30.0}),
@@ -66,14 +66,14 @@ VARIANTS: list[tuple[str, PlatoonConfig, DesignOptions, dict]] = [
         {},
     ),
     (
-        "V_o halved (±5 on x, ±10 on u)",
-        BASE.replace(omega_bound_state=(5, 5, 5), omega_bound_input=10),
+        "V_o halved (±7.5 on a, ±35 on u)",
+        BASE.replace(omega_bound_state=(5, 5, 7.5), omega_bound_input=35),
         DesignOptions(),
         {},
     ),
     (
-        "V_o doubled (±20 on x, ±40 on u)",
-        BASE.replace(omega_bound_state=(20, 20, 20), omega_bound_input=40),
+        "V_o doubled (±30 on a, ±140 on u)",
+        BASE.replace(omega_bound_state=(20, 20, 30), omega_bound_input=140),
         DesignOptions(),
         {},
     ),

@@ -95,6 +95,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     summary = reproduce_summary(results, steps)
     print(f"gain table: {table.source} ({len(table)} certified topologies)")
     print(format_reproduction(summary, config))
+    from .experiment import omega_box_report
+
+    inside, text = omega_box_report(results, config)
+    print(f"V_o {'held' if inside else 'LEFT (observer certificate does not apply)'} along every run: {text}")
     if args.json:
         _write_json(args.json, summary)
     if args.plots:

@@ -119,10 +119,14 @@ class PlatoonConfig:
         (0.0, 0.0, 1.0),
     )
     """3x3 block of the common observer matrix 𝐏 = blkdiag(block, ..., block)."""
-    omega_bound_state: tuple[float, float, float] = (10.0, 10.0, 10.0)
-    """Half-widths of the box V_o on each car's [Δd, Δv, a] (m, m/s, m/s^2)."""
-    omega_bound_input: float = 20.0
-    """Half-width of the box V_o on each input u_i [m/s^2]."""
+    omega_bound_state: tuple[float, float, float] = (10.0, 10.0, 15.0)
+    """Half-widths of the box V_o on each car's [Δd, Δv, a] (m, m/s, m/s^2).
+
+    Only ``a`` enters ``E ω`` (no car's dynamics depend on another car's Δd or
+    Δv); 15 m/s² encloses the paper's runs (peak |a| 12.8, decentralized).
+    """
+    omega_bound_input: float = 70.0
+    """Half-width of the box V_o on each input u_i [m/s^2] (peak |u| 62.1 in the paper's runs)."""
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__

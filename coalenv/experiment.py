@@ -70,6 +70,10 @@ class Trajectory:
         ]
         return float(np.average([n_links_on(m) for m in self.topologies], weights=steps))
 
+    def omega_peak(self) -> tuple[float, float]:
+        """Peak ``|a_i|`` and ``|u_i|`` along the run (the ω entries that enter ``E ω``)."""
+        return float(np.abs(self.X[:, 2::3]).max()), float(np.abs(self.U).max())
+
     def summary(self) -> dict:
         return {
             "J_x": self.J_x,
@@ -208,6 +212,15 @@ def reproduce(
         "centralized": run_closed_loop(table, fixed_chooser(full), x0, xhat0, steps),
         "decentralized": run_closed_loop(table, fixed_chooser(0), x0, xhat0, steps),
     }
+
+
+def omega_box_report(results: dict[str, Trajectory], config: PlatoonConfig) -> tuple[bool, str]:
+    """Whether every run stayed inside ``V_o`` (the observer certificate's assumption)."""
+    a_max = max(tr.omega_peak()[0] for tr in results.values())
+    u_max = max(tr.omega_peak()[1] for tr in results.values())
+    a_b, u_b = config.omega_bound_state[2], config.omega_bound_input
+    ok = a_max <= a_b and u_max <= u_b
+    return ok, f"peak |a| {a_max:.2f} vs bound {a_b:g}, peak |u| {u_max:.2f} vs bound {u_b:g}"
 
 
 def check_paper_targets(summary: dict) -> dict[str, tuple[bool, str]]:

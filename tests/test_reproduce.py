@@ -89,3 +89,14 @@ def test_bad_config_file_is_a_clear_error(tmp_path, capsys):
     cfg.write_text(json.dumps({"n_car": 2}))
     assert main(["design", "--config", str(cfg)]) == 2
     assert "unknown key(s) ['n_car']" in capsys.readouterr().err
+
+
+def test_runs_stay_inside_the_observer_box(paper_table):
+    """The observer certificate assumes ω ∈ V_o; the paper's runs must respect it."""
+    from coalenv.experiment import omega_box_report, reproduce
+
+    res = reproduce(paper_table)
+    ok, text = omega_box_report(res, paper_table.config)
+    assert ok, text
+    a_peak = max(np.abs(tr.X[:, 2::3]).max() for tr in res.values())
+    assert 4.5 <= a_peak <= paper_table.config.omega_bound_state[2]
