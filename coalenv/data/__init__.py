@@ -1,0 +1,1 @@
+"""Shipped data: the certified gain table of PlatoonConfig.paper()."""
