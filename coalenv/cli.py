@@ -88,6 +88,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from .gains import GainTable, design_gains
 
     t0 = time.perf_counter()
+    if args.plots:
+        from .plotting import _pyplot
+
+        _pyplot()  # fail before the run when matplotlib is missing
     config = _load_config(args.config)
     table = GainTable.load(args.table, config) if args.table else design_gains(config, progress=True)
     results = reproduce(table, horizon_s=args.horizon)
@@ -137,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, RuntimeError, OSError) as exc:
+    except (ValueError, RuntimeError, OSError, ImportError) as exc:
         print(f"coalenv {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

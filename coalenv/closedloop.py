@@ -90,6 +90,23 @@ class PeriodJump:
         return self.Phi @ xi, float(xi @ self.Gx @ xi), float(xi @ self.Ge @ xi)
 
 
+def period_jumps(table) -> dict[int, PeriodJump]:
+    """`PeriodJump` of every certified topology of a `GainTable` (T = ``period_steps``)."""
+    from .model import plant
+    from .topology import masks as topology_masks
+
+    cfg = table.config
+    p = plant(cfg)
+    wx, we = cost_weights(cfg)
+    out = {}
+    for mask, g in table.items():
+        mk = topology_masks(mask, cfg)
+        a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
+        amat = closed_loop_matrix(p, a_lam, b_lam, g.Kx, g.Ku, g.L)
+        out[mask] = PeriodJump.build(amat, cfg.period_steps, wx, we)
+    return out
+
+
 def simulate_steps(
     plant: Plant,
     a_lam: np.ndarray,

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .closedloop import cost_weights, masked_plant, simulate_steps
+from .closedloop import cost_weights, masked_plant, period_jumps, rho_after, simulate_steps
 from .config import PAPER_ACCEL_ERROR, PAPER_X0, PlatoonConfig
 from .gains import GainTable
 from .model import observer_matrix, plant
@@ -149,6 +149,47 @@ def run_closed_loop(
         comm=comm,
         period_steps=T,
     )
+
+
+def run_periods(
+    table: GainTable,
+    chooser: Chooser,
+    x0: np.ndarray,
+    xhat0: np.ndarray,
+    n_periods: int,
+    u0: np.ndarray | None = None,
+    rho0: float | None = None,
+    initial_topology: int | None = None,
+) -> dict:
+    """The same run as `run_closed_loop`, one closed-form jump per period.
+
+    Returns ``{"J_x", "J_e", "comm", "topologies", "xi"}`` (``xi`` the final
+    ``[x; u; e]``); no per-step trajectory.  Tests check it against the step
+    loop.
+    """
+    cfg = table.config
+    jumps = period_jumps(table)
+    u = np.zeros(cfg.n_u) if u0 is None else np.asarray(u0, dtype=float)
+    x = np.asarray(x0, dtype=float)
+    xi = np.concatenate([x, u, np.asarray(xhat0, dtype=float) - x])
+    nx, nu = cfg.n_x, cfg.n_u
+    e0 = xi[nx + nu :]
+    rho = float(e0 @ observer_matrix(cfg) @ e0) if rho0 is None else float(rho0)
+    current = n_topologies(cfg) - 1 if initial_topology is None else int(initial_topology)
+    T = cfg.period_steps
+    jx = je = comm = 0.0
+    tops = []
+    for i in range(n_periods):
+        xhat = xi[:nx] + xi[nx + nu :]
+        current = int(chooser(i * T, xhat, xi[nx : nx + nu].copy(), rho, current))
+        xi, dx, de = jumps[current].step(xi)
+        g = table[current]
+        rho = rho_after(rho, g.beta, g.sigma, T)
+        jx += dx
+        je += de
+        comm += cfg.link_cost * n_links_on(current) * T
+        tops.append(current)
+    return {"J_x": jx, "J_e": je, "comm": comm, "topologies": tops, "xi": xi}
 
 
 def fixed_chooser(mask: int) -> Chooser:

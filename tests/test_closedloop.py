@@ -72,3 +72,16 @@ def test_rho_after_closed_form():
     beta, sigma, rho0, n = 0.8, 0.03, 400.0, 100
     expect = beta**n * rho0 + sigma * (1 - beta**n) / (1 - beta)
     assert rho_after(rho0, beta, sigma, n) == pytest.approx(expect, rel=1e-12)
+
+
+def test_switching_run_by_jumps_equals_step_loop(paper_table):
+    """A whole LMI-switcher run: closed-form period jumps vs the per-step loop."""
+    from coalenv.experiment import lmi_chooser, paper_initial_condition, run_closed_loop, run_periods
+
+    x0, xhat0 = paper_initial_condition()
+    steps = run_closed_loop(paper_table, lmi_chooser(paper_table), x0, xhat0, 2000)
+    jumps = run_periods(paper_table, lmi_chooser(paper_table), x0, xhat0, 20)
+    assert jumps["topologies"] == steps.topologies
+    assert jumps["J_x"] == pytest.approx(steps.J_x, rel=1e-9)
+    assert jumps["J_e"] == pytest.approx(steps.J_e, rel=1e-9)
+    assert jumps["comm"] == steps.comm
