@@ -114,6 +114,24 @@ def observer_vertices(config: PlatoonConfig, e_mat: np.ndarray) -> tuple[np.ndar
     return omega, omega @ e_mat.T
 
 
+@dataclass(frozen=True)
+class ObserverData:
+    """What Theorem 2 needs for one topology: ``A_Λ``, ``E ω`` at each vertex, 𝐏."""
+
+    mask: np.ndarray
+    a_lam: np.ndarray
+    e_omega: np.ndarray
+    pbold: np.ndarray
+
+
+def observer_data(config: PlatoonConfig, mask: int) -> ObserverData:
+    p = plant(config)
+    mk = topology_masks(mask, config)
+    a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
+    _, e_omega = observer_vertices(config, np.hstack([p.A - a_lam, p.B - b_lam]))
+    return ObserverData(mk["L"], a_lam, e_omega, observer_matrix(config))
+
+
 def _observer_lmi(pbold, a_lam, ybold, c, e_omega, beta, sigma) -> list[np.ndarray]:
     """The observer LMI matrix of Theorem 2 at every vertex, for numeric values."""
     nx = a_lam.shape[0]
@@ -178,14 +196,11 @@ def design_controller(config: PlatoonConfig, mask: int, options: DesignOptions):
 def design_observer(config: PlatoonConfig, mask: int, options: DesignOptions):
     """Theorem 2 with a common 𝐏.  Returns ``(status, L, beta, sigma, time)``."""
     p = plant(config)
-    mk = topology_masks(mask, config)
-    a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
-    e_mat = np.hstack([p.A - a_lam, p.B - b_lam])
-    _, e_omega = observer_vertices(config, e_mat)
-    pbold = observer_matrix(config)
+    od = observer_data(config, mask)
+    a_lam, e_omega, pbold = od.a_lam, od.e_omega, od.pbold
     nx = p.n_x
     prob = Problem()
-    y_var = prob.matrix(mk["L"])
+    y_var = prob.matrix(od.mask)
     beta_v = prob.scalar()
     sigma_v = prob.scalar()
     ybold = y_var.expr()
@@ -276,10 +291,8 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
     if rad_ctrl >= 1.0:
         raise VerificationError(f"controller: ideal closed loop unstable (spectral radius {rad_ctrl:.6f})")
     # observer (Theorem 2 at every vertex)
-    a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
-    e_mat = np.hstack([p.A - a_lam, p.B - b_lam])
-    _, e_omega = observer_vertices(config, e_mat)
-    pbold = observer_matrix(config)
+    od = observer_data(config, g.mask)
+    a_lam, e_omega, pbold = od.a_lam, od.e_omega, od.pbold
     obs = min(
         _rel_min_eig(m) for m in _observer_lmi(pbold, a_lam, pbold @ g.L, p.C, e_omega, g.beta, g.sigma)
     )
@@ -287,6 +300,7 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
     if obs < -OBSERVER_TOL:
         raise VerificationError(f"observer: Theorem 2 LMI violated (relative λ_min {obs:.3g})")
     # analysis (the certificate used online)
+    a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
     amat = closed_loop_matrix(p, a_lam, b_lam, g.Kx, g.Ku, g.L)
     qd = _q_diag(config, with_e=True)
     lyap = amat.T @ g.P @ amat - g.P + np.diag(qd)

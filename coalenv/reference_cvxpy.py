@@ -13,9 +13,9 @@ import numpy as np
 
 from .closedloop import closed_loop_matrix, masked_plant
 from .config import DesignOptions, PlatoonConfig
-from .design import _controller_matrices, _q_diag, observer_vertices
+from .design import _controller_matrices, _q_diag, observer_data
 from .lmi import DEFAULT_SETTINGS
-from .model import observer_matrix, plant
+from .model import plant
 from .topology import masks as topology_masks
 
 
@@ -63,17 +63,14 @@ def observer_cvxpy(config: PlatoonConfig, mask: int, options: DesignOptions) -> 
     import cvxpy as cp
 
     p = plant(config)
-    mk = topology_masks(mask, config)
-    a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
-    e_mat = np.hstack([p.A - a_lam, p.B - b_lam])
-    _, e_omega = observer_vertices(config, e_mat)
-    pb = observer_matrix(config)
+    od = observer_data(config, mask)
+    a_lam, e_omega, pb = od.a_lam, od.e_omega, od.pbold
     nx, ny = config.n_x, config.n_y
     yb = cp.Variable((nx, ny))
     beta = cp.Variable()
     sigma = cp.Variable()
     top = pb @ a_lam - yb @ p.C
-    cons = [cp.multiply(~mk["L"], yb) == 0, beta <= 1 - options.observer_margin]
+    cons = [cp.multiply(~od.mask, yb) == 0, beta <= 1 - options.observer_margin]
     for w in e_omega:
         col = (pb @ w).reshape(-1, 1)
         lmi = cp.bmat(
