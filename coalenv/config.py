@@ -71,6 +71,16 @@ def _int_at_least(name: str, value: Any, low: int) -> int:
     return v
 
 
+def _as_tuple(name: str, value: Any, length: int | None = None, what: str = "values") -> tuple:
+    """``value`` as a tuple (of ``length`` items), or a `ConfigError` naming ``name``."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise ConfigError(f"{name}: expected a sequence of {what} but found {value!r}")
+    out = tuple(value)
+    if length is not None and len(out) != length:
+        raise ConfigError(f"{name}: expected {length} {what} but found {len(out)}")
+    return out
+
+
 def _check_keys(cls: type, data: Mapping[str, Any]) -> None:
     valid = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(data) - set(valid))
@@ -136,6 +146,8 @@ class PlatoonConfig:
         if isinstance(tau, (int, float)) and not isinstance(tau, bool):
             taus = (float(tau),) * n
         else:
+            if isinstance(tau, (str, bytes)) or not hasattr(tau, "__iter__"):
+                raise ConfigError(f"tau: expected a number or {n} numbers (one per car) but found {tau!r}")
             taus = tuple(tau)  # type: ignore[arg-type]
             if len(taus) != n:
                 raise ConfigError(f"tau: expected a scalar or {n} values (one per car) but found {len(taus)}")
@@ -149,9 +161,14 @@ class PlatoonConfig:
         set_(self, "kappa_steps", _int_at_least("kappa_steps", self.kappa_steps, 0))
         set_(self, "period_steps", _int_at_least("period_steps", self.period_steps, 1))
         set_(self, "links", _validate_links(self.links, n))
-        blk = tuple(tuple(float(v) for v in row) for row in self.observer_p_block)
-        if len(blk) != 3 or any(len(row) != 3 for row in blk):
-            raise ConfigError("observer_p_block: expected a 3x3 matrix")
+        rows = _as_tuple("observer_p_block", self.observer_p_block, 3, "rows")
+        blk = tuple(
+            tuple(
+                _finite(f"observer_p_block[{i}][{j}]", v)
+                for j, v in enumerate(_as_tuple(f"observer_p_block[{i}]", row, 3, "numbers"))
+            )
+            for i, row in enumerate(rows)
+        )
         import numpy as np
 
         b = np.array(blk)
@@ -160,9 +177,7 @@ class PlatoonConfig:
         if np.linalg.eigvalsh(b).min() <= 0:
             raise ConfigError("observer_p_block: expected a positive definite matrix")
         set_(self, "observer_p_block", blk)
-        osb = tuple(self.omega_bound_state)
-        if len(osb) != 3:
-            raise ConfigError("omega_bound_state: expected 3 values for [Δd, Δv, a]")
+        osb = _as_tuple("omega_bound_state", self.omega_bound_state, 3, "values for [Δd, Δv, a]")
         set_(
             self,
             "omega_bound_state",
@@ -228,8 +243,8 @@ def _validate_links(links: Sequence[Sequence[int]] | None, n: int) -> tuple[tupl
         return chain_links(n)
     out: list[tuple[int, int]] = []
     seen: set[frozenset[int]] = set()
-    for k, pair in enumerate(links):
-        p = tuple(pair)
+    for k, pair in enumerate(_as_tuple("links", links, None, "car pairs")):
+        p = _as_tuple(f"links[{k}]", pair, None, "car numbers")
         if len(p) != 2:
             raise ConfigError(f"links[{k}]: expected a pair of car numbers but found {pair!r}")
         i, j = (_int_at_least(f"links[{k}]", v, 1) for v in p)
@@ -242,7 +257,7 @@ def _validate_links(links: Sequence[Sequence[int]] | None, n: int) -> tuple[tupl
         if key in seen:
             raise ConfigError(f"links[{k}]: duplicate link {{{i}, {j}}}")
         seen.add(key)
-        out.append((i, j))
+        out.append((min(i, j), max(i, j)))  # a link is undirected: {2, 1} is stored as (1, 2)
     return tuple(out)
 
 
@@ -257,7 +272,7 @@ class DesignOptions:
     analysis_margin: float = 1e-3
     """Strictness of 𝔸ᵀP𝔸 - P ⪯ -(1 + margin) Q_Λ (relative to Q_Λ)."""
     controller_margin: float = 1e-6
-    """Strictness of the controller LMI, relative to the largest entry of 𝒬^-1."""
+    """Strictness of the controller LMI (absolute, in the scaled units of the solve)."""
     observer_margin: float = 1e-9
     """Strictness of the observer LMI (absolute, 𝐏 units)."""
     tol: float = 1e-9
@@ -316,7 +331,6 @@ DESIGN_FIELDS = (
     "r",
     "q_e",
     "observer_p_block",
-    "omega_bound_state",
     "omega_bound_input",
 )
 
@@ -330,6 +344,8 @@ def fingerprint(config: PlatoonConfig, options: DesignOptions) -> str:
         "solver": {"clarabel": DEFAULT_SETTINGS, "fallbacks": list(FALLBACK_SETTINGS)},
         "design_version": DESIGN_VERSION,
         "config": {k: cfg[k] for k in DESIGN_FIELDS},
+        # only the acceleration bound enters E ω (no car depends on another's Δd, Δv)
+        "omega_bound_state_used": cfg["omega_bound_state"][2],
         "options": options.solver_dict(),
     }
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))

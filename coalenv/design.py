@@ -45,6 +45,8 @@ class VerificationError(ValueError):
 #: Relative tolerances of the numpy verification of each LMI.
 CONTROLLER_TOL = 1e-7
 OBSERVER_TOL = 1e-8
+#: A negative σ down to this is solver round-off and is clipped to 0; below it the topology fails.
+SIGMA_CLIP_TOL = 1e-8
 
 
 @dataclass(frozen=True)
@@ -255,7 +257,11 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
     ``M_Λ``), controller certificate and closed-loop spectral radius of the
     ideal loop, observer LMI at every vertex with ``β ∈ (0, 1)``, ``σ ≥ 0``,
     and the analysis certificate ``𝔸ᵀP𝔸 - P + Q_Λ ≺ 0`` with ``P ≻ 0`` and
-    ``ρ(𝔸) < 1``.  Returns the margins (all > 0 when it passes).
+    ``ρ(𝔸) < 1``.  Returns the margins: the analysis margin and both radius
+    margins are > 0 when it passes; the controller and observer margins are
+    relative minimum eigenvalues, accepted down to ``-CONTROLLER_TOL`` and
+    ``-OBSERVER_TOL`` (solver round-off on LMIs that are not the online
+    certificate).
     """
     p = plant(config)
     mk = topology_masks(g.mask, config)
@@ -267,8 +273,8 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
             raise VerificationError(f"{name}: expected shape {shape} but found {arr.shape}")
         if not np.all(np.isfinite(arr)):
             raise VerificationError(f"{name}: not finite")
-    for name in ("Kx", "Ku", "L", "P"):
-        outside = np.abs(np.where(mk[name], 0.0, getattr(g, name))).max(initial=0.0)
+    for name, mname in (("Kx", "Kx"), ("Ku", "Ku"), ("L", "L"), ("P", "P"), ("Pz", "W")):
+        outside = np.abs(np.where(mk[mname], 0.0, getattr(g, name))).max(initial=0.0)
         if outside != 0.0:
             raise VerificationError(f"{name}: entries outside M_Λ are not zero (max {outside:.3g})")
     if not (0.0 < g.beta < 1.0):
@@ -341,7 +347,9 @@ def design_topology(config: PlatoonConfig, mask: int, options: DesignOptions) ->
     if gain_l is None:
         return f"observer: solver status {st}"
     gain_l = np.where(mk["L"], gain_l, 0.0)
-    sigma = max(sigma, 0.0)  # σ ≈ -1e-10 when E = 0 (SPEC §4)
+    if sigma < -SIGMA_CLIP_TOL:
+        return f"observer: σ = {sigma:.3g} < 0 beyond round-off"
+    sigma = max(sigma, 0.0)  # σ ≈ -1e-10 when E = 0 (SPEC §4); raising σ only relaxes the LMI
     try:
         st, pmat, _ = design_analysis(config, mask, kx, ku, gain_l, options)
     except Exception as exc:

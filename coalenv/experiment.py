@@ -20,8 +20,8 @@ from .config import PAPER_ACCEL_ERROR, PAPER_X0, PlatoonConfig
 from .gains import GainTable
 from .model import observer_matrix, plant
 from .switching import SwitchingRule
+from .topology import check_mask, n_links_on, n_topologies
 from .topology import masks as topology_masks
-from .topology import n_links_on, n_topologies
 
 #: The paper's table (section 6) and the settling time it reports.
 PAPER_RESULTS = {
@@ -84,6 +84,28 @@ class Trajectory:
         }
 
 
+def _initial_state(cfg: PlatoonConfig, x0, xhat0, u0, rho0, initial_topology):
+    """Validated ``(x, xhat, u, rho, topology)`` at the start of a run."""
+    x = np.array(x0, dtype=float)
+    xhat = np.array(xhat0, dtype=float)
+    u = np.zeros(cfg.n_u) if u0 is None else np.array(u0, dtype=float)
+    for name, v, n in (("x0", x, cfg.n_x), ("xhat0", xhat, cfg.n_x), ("u0", u, cfg.n_u)):
+        if v.shape != (n,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"{name}: expected a finite array of shape ({n},) but found {v.shape}")
+    e0 = xhat - x
+    rho = float(e0 @ observer_matrix(cfg) @ e0) if rho0 is None else float(rho0)
+    if not (np.isfinite(rho) and rho >= 0):
+        raise ValueError(f"rho0: expected a finite value >= 0 but found {rho0!r}")
+    top = n_topologies(cfg) - 1 if initial_topology is None else check_mask(initial_topology, cfg)
+    return x, xhat, u, rho, top
+
+
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name}: expected an integer >= 1 but found {value!r}")
+    return int(value)
+
+
 def run_closed_loop(
     table: GainTable,
     chooser: Chooser,
@@ -103,15 +125,8 @@ def run_closed_loop(
     cfg = table.config
     p = plant(cfg)
     wx, we = cost_weights(cfg)
-    x = np.asarray(x0, dtype=float).copy()
-    xhat = np.asarray(xhat0, dtype=float).copy()
-    u = np.zeros(cfg.n_u) if u0 is None else np.asarray(u0, dtype=float).copy()
-    for name, v, n in (("x0", x, cfg.n_x), ("xhat0", xhat, cfg.n_x), ("u0", u, cfg.n_u)):
-        if v.shape != (n,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"{name}: expected a finite array of shape ({n},) but found {v.shape}")
-    e0 = xhat - x
-    rho = float(e0 @ observer_matrix(cfg) @ e0) if rho0 is None else float(rho0)
-    current = n_topologies(cfg) - 1 if initial_topology is None else int(initial_topology)
+    horizon_steps = _positive_int("horizon_steps", horizon_steps)
+    x, xhat, u, rho, current = _initial_state(cfg, x0, xhat0, u0, rho0, initial_topology)
     T = cfg.period_steps
     xs, us, es, rhos, tops = [], [], [], [], []
     jx = je = comm = 0.0
@@ -168,14 +183,11 @@ def run_periods(
     loop.
     """
     cfg = table.config
+    n_periods = _positive_int("n_periods", n_periods)
+    x, xhat, u, rho, current = _initial_state(cfg, x0, xhat0, u0, rho0, initial_topology)
     jumps = period_jumps(table)
-    u = np.zeros(cfg.n_u) if u0 is None else np.asarray(u0, dtype=float)
-    x = np.asarray(x0, dtype=float)
-    xi = np.concatenate([x, u, np.asarray(xhat0, dtype=float) - x])
+    xi = np.concatenate([x, u, xhat - x])
     nx, nu = cfg.n_x, cfg.n_u
-    e0 = xi[nx + nu :]
-    rho = float(e0 @ observer_matrix(cfg) @ e0) if rho0 is None else float(rho0)
-    current = n_topologies(cfg) - 1 if initial_topology is None else int(initial_topology)
     T = cfg.period_steps
     jx = je = comm = 0.0
     tops = []
@@ -225,7 +237,9 @@ def lmi_chooser(table: GainTable, rho_mode: str = "active") -> Chooser:
     sigmas = np.array([table[m].sigma for m in rule.masks])
     state: dict[str, np.ndarray] = {}
 
-    def choose_pc(k, xhat, u, rho, current):  # noqa: ARG001
+    def choose_pc(k, xhat, u, rho, current):
+        if k == 0:  # a new run: every candidate starts from the run's ρ(0)
+            state.pop("rho", None)
         r = state.get("rho", np.full(len(rule.masks), rho))
         r = betas**T * r + sigmas * (1 - betas**T) / (1 - betas)
         state["rho"] = r
@@ -240,7 +254,10 @@ def reproduce(
     """Run the three schemes of the paper from its initial condition."""
     cfg = table.config
     x0, xhat0 = paper_initial_condition(cfg)
-    steps = int(round(horizon_s / cfg.ts))
+    h = float(horizon_s)
+    if not (np.isfinite(h) and h >= cfg.ts):
+        raise ValueError(f"horizon: expected a finite value >= Ts = {cfg.ts:g} s but found {horizon_s!r}")
+    steps = int(round(h / cfg.ts))
     full = n_topologies(cfg) - 1
     for scheme, mask in (("centralized", full), ("decentralized", 0)):
         if mask not in table:
@@ -270,7 +287,8 @@ def check_paper_targets(summary: dict) -> dict[str, tuple[bool, str]]:
     co, ce, de = s["coalitional"], s["centralized"], s["decentralized"]
     r_dec = de["J_x"] / ce["J_x"]
     r_co = co["J_x"] / ce["J_x"]
-    comm_ratio = co["comm"] / ce["comm"]
+    # with free links (c = 0) there is no communication cost to compare
+    comm_ratio = co["comm"] / ce["comm"] if ce["comm"] > 0 else float("nan")
     return {
         "ordering J_x: centralized <= coalitional < decentralized": (
             ce["J_x"] <= co["J_x"] < de["J_x"],

@@ -127,8 +127,11 @@ class GainTable:
                 file_cfg = PlatoonConfig.from_dict(meta["config"])
                 file_opt = DesignOptions.from_dict(meta["options"])
                 gains = {}
+                n_top = 1 << file_cfg.n_links
                 for key, tm in meta["topologies"].items():
                     mask = int(key)
+                    if not 0 <= mask < n_top:
+                        raise GainTableError(f"{path}: topology {mask} is outside [0, {n_top})")
                     arr = {n: np.array(z[f"t{mask}_{n}"], dtype=float) for n in _ARRAYS}
                     gains[mask] = TopologyGains(
                         mask=mask,

@@ -18,7 +18,7 @@ slice           length    content
 ==============  ========  ==========================================
 
 The scales are powers of two, so `ObservationLayout.decode` returns
-bit-for-bit the values that were encoded: a policy that decodes them
+bit-for-bit the values that were encoded (and the integer step ``k``): a policy that decodes them
 decides exactly as one handed the raw values.
 """
 
@@ -73,12 +73,14 @@ class ObservationLayout:
         k: int,
         x: np.ndarray | None = None,
     ) -> np.ndarray:
+        if not (np.isfinite(rho) and rho >= 0):
+            raise ValueError(f"rho: expected a finite value >= 0 but found {rho!r}")
         s = self.slices
         obs = np.zeros(self.size)
         obs[s["xhat"]] = np.asarray(xhat) * X_SCALE
         obs[s["u"]] = np.asarray(u) * U_SCALE
         obs[s["rho"]] = rho * RHO_SCALE
-        obs[s["log_rho"]] = np.log(max(rho, 0.0) + 1e-12) / 16.0
+        obs[s["log_rho"]] = np.log(rho + 1e-12) / 16.0
         obs[s["topology"]] = [(int(topology) >> b) & 1 for b in range(self.n_links)]
         obs[s["time"]] = k / self.horizon_steps
         if self.privileged:
@@ -100,5 +102,5 @@ class ObservationLayout:
             "u": obs[..., s["u"]] / U_SCALE,
             "rho": obs[..., s["rho"].start] / RHO_SCALE,
             "topology": (bits * weights).sum(axis=-1),
-            "k": obs[..., s["time"].start] * self.horizon_steps,
+            "k": np.rint(obs[..., s["time"].start] * self.horizon_steps).astype(np.int64),
         }

@@ -81,8 +81,10 @@ class SwitchingRule:
         A scalar ``ρ`` gives shape ``(3N,)``; one ``ρ`` per topology ``(K,)``
         gives ``(K, 3N)``.
         """
-        r = np.sqrt(np.maximum(np.asarray(rho, dtype=float), 0.0))
-        return r[..., None] * self._d
+        r = np.asarray(rho, dtype=float)
+        if not np.all(np.isfinite(r)) or np.any(r < 0):
+            raise ValueError(f"rho: expected finite values >= 0 but found {rho!r}")
+        return np.sqrt(r)[..., None] * self._d
 
     def worst_case(self, xhat: np.ndarray, u: np.ndarray, rho: float | np.ndarray) -> np.ndarray:
         """``max ξᵀ P_Λ ξ`` over the box vertices, for every topology; shape ``(K,)``.

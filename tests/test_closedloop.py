@@ -48,6 +48,7 @@ def test_one_step_matches_the_matrix(paper_table, rng):
     u1 = g.Kx @ xhat + g.Ku @ u
     xhat1 = a_l @ xhat + b_l @ u + g.L @ (p.C @ x - p.C @ xhat)
     x1 = p.A @ x + p.B @ u
+    np.testing.assert_allclose(out["x"], x1, rtol=1e-14)
     np.testing.assert_allclose(out["u"], u1, rtol=1e-14)
     np.testing.assert_allclose(out["xhat"], xhat1, rtol=1e-14)
     xi1 = closed_loop_matrix(p, a_l, b_l, g.Kx, g.Ku, g.L) @ np.concatenate([x, u, xhat - x])

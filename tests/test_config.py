@@ -94,3 +94,30 @@ def test_fingerprint_tracks_design_fields_only():
     assert fingerprint(PlatoonConfig(tau=0.2), o) != base
     assert fingerprint(PlatoonConfig.paper(), DesignOptions(scale=10.0)) != base
     assert fingerprint(PlatoonConfig.paper(), DesignOptions(processes=1)) == base
+
+
+@pytest.mark.parametrize(
+    "field,value,words",
+    [
+        ("tau", None, "tau: expected a number or 4 numbers"),
+        ("tau", "fast", "tau: expected a number or 4 numbers"),
+        ("links", 5, "links: expected a sequence of car pairs"),
+        ("links", [5], r"links\[0\]: expected a sequence of car numbers"),
+        ("omega_bound_state", 5.0, "omega_bound_state: expected a sequence"),
+        ("omega_bound_state", (1, 2), "omega_bound_state: expected 3 values"),
+        ("observer_p_block", ((1, 0, 0), (0, "x", 0), (0, 0, 1)), r"observer_p_block\[1\]\[1\]"),
+        ("observer_p_block", ((1, 0), (0, 1)), "observer_p_block: expected 3 rows"),
+    ],
+)
+def test_malformed_values_name_the_field(field, value, words):
+    with pytest.raises(ConfigError, match=words):
+        PlatoonConfig(**{field: value})
+
+
+def test_reversed_link_is_the_same_link():
+    assert PlatoonConfig(links=[(2, 1), (3, 2), (4, 3)]).links == PlatoonConfig.paper().links
+    o = DesignOptions()
+    assert fingerprint(PlatoonConfig(links=[(2, 1), (3, 2), (4, 3)]), o) == fingerprint(PlatoonConfig(), o)
+    # the unused Δd, Δv bounds of V_o do not force a redesign; the acceleration bound does
+    assert fingerprint(PlatoonConfig(omega_bound_state=(1, 1, 15)), o) == fingerprint(PlatoonConfig(), o)
+    assert fingerprint(PlatoonConfig(omega_bound_state=(10, 10, 16)), o) != fingerprint(PlatoonConfig(), o)

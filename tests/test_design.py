@@ -211,3 +211,63 @@ def test_unguarded_script_falls_back_to_serial_design(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "RESULT [0, 1]" in out.stdout
     assert "designing in this process instead" in out.stderr
+
+
+@pytest.mark.parametrize("mask", [0, 3, 5, 7])
+def test_raw_solver_gains_already_have_the_structure(mask):
+    """Before projection, K = Y W⁻¹ and L = 𝐏⁻¹𝐘 leak nothing outside M_Λ (a mask bug would)."""
+    from coalenv.design import design_controller, design_observer
+
+    cfg = PlatoonConfig.paper()
+    mk = masks(mask, cfg)
+    _, k, pz, _ = design_controller(cfg, mask, SERIAL)
+    _, gain_l, _, _, _ = design_observer(cfg, mask, SERIAL)
+    km = np.hstack([mk["Kx"], mk["Ku"]])
+    assert np.abs(k[~km]).max(initial=0.0) <= 1e-9 * np.abs(k).max()
+    assert np.abs(gain_l[~mk["L"]]).max(initial=0.0) <= 1e-12 * np.abs(gain_l).max()
+    assert np.abs(pz[~mk["W"]]).max(initial=0.0) <= 1e-9 * np.abs(pz).max()
+
+
+def test_observer_vertices_counts_and_full_enumeration(paper_table):
+    """Only the nonzero columns of E enter; the reduced set certifies every full vertex."""
+    from coalenv.design import _observer_lmi, observer_data, observer_vertices
+
+    cfg = paper_table.config
+    p = plant(cfg)
+    expect = {0: 32, 1: 8, 2: 8, 4: 8, 3: 2, 5: 2, 6: 2, 7: 1}  # 2^(2·borders - 1)
+    for mask, count in expect.items():
+        od = observer_data(cfg, mask)
+        assert od.e_omega.shape[0] == count, mask
+        mk = masks(mask, cfg)
+        a_l, b_l = masked_plant(p, mk["A"], mk["B"])
+        e_mat = np.hstack([p.A - a_l, p.B - b_l])
+        cols = np.flatnonzero(np.any(e_mat != 0, axis=0))
+        nx = cfg.n_x
+        # the columns are the a and u of the car ahead of each border, never Δd or Δv
+        assert all((c < nx and c % 3 == 2) or c >= nx for c in cols)
+        omega, _ = observer_vertices(cfg, e_mat)
+        bounds = np.concatenate([np.tile(cfg.omega_bound_state, 4), np.full(4, cfg.omega_bound_input)])
+        full = []
+        for signs in itertools.product((1.0, -1.0), repeat=cols.size):
+            w = np.zeros(bounds.size)
+            w[cols] = np.array(signs) * bounds[cols]
+            full.append(e_mat @ w)
+        g = paper_table[mask]
+        mats = _observer_lmi(od.pbold, od.a_lam, od.pbold @ g.L, p.C, np.array(full), g.beta, g.sigma)
+        assert min(np.linalg.eigvalsh(m)[0] for m in mats) > -1e-9
+        assert np.all(np.abs(omega[:, [i for i in range(bounds.size) if i not in cols]]) == 0)
+
+
+def test_certificate_bounds_the_cost_to_go(paper_table, rng):
+    """ξ0ᵀ P_Λ ξ0 ≥ Σ_k ℓ(k) for a fixed topology (the meaning of eq. PA)."""
+    cfg = paper_table.config
+    p = plant(cfg)
+    q = np.diag([1.0] * 12 + [0.1] * 4 + [0.1] * 12)
+    for mask, g in paper_table.items():
+        mk = masks(mask, cfg)
+        a_l, b_l = masked_plant(p, mk["A"], mk["B"])
+        amat = closed_loop_matrix(p, a_l, b_l, g.Kx, g.Ku, g.L)
+        cost_to_go = sl.solve_discrete_lyapunov(amat.T, q)  # exact Σ 𝔸ᵀᵏ Q 𝔸ᵏ
+        assert np.linalg.eigvalsh(g.P - cost_to_go)[0] >= 0.0, mask
+        xi = rng.normal(size=28)
+        assert xi @ g.P @ xi >= xi @ cost_to_go @ xi

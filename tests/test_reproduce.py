@@ -100,3 +100,97 @@ def test_runs_stay_inside_the_observer_box(paper_table):
     assert ok, text
     a_peak = max(np.abs(tr.X[:, 2::3]).max() for tr in res.values())
     assert 4.5 <= a_peak <= paper_table.config.omega_bound_state[2]
+
+
+def test_independent_loop_gives_the_same_costs(paper_table, reproduction):
+    """A loop written here from the paper's equations, not the package's simulator."""
+    from coalenv.experiment import paper_initial_condition
+    from coalenv.model import plant
+    from coalenv.topology import masks
+
+    p = plant(paper_table.config)
+    x, xhat = paper_initial_condition()
+    u = np.zeros(4)
+    for scheme, mask in (("centralized", 7), ("decentralized", 0)):
+        g = paper_table[mask]
+        mk = masks(mask, paper_table.config)
+        a_l, b_l = p.A * mk["A"], p.B * mk["B"]
+        xx, xh, uu = x.copy(), xhat.copy(), u.copy()
+        jx = je = 0.0
+        for _ in range(2000):
+            e = xh - xx
+            jx += xx @ xx + 0.1 * uu @ uu
+            je += 0.1 * e @ e
+            y = p.C @ xx
+            xx, xh, uu = (
+                p.A @ xx + p.B @ uu,
+                a_l @ xh + b_l @ uu + g.L @ (y - p.C @ xh),
+                g.Kx @ xh + g.Ku @ uu,
+            )
+        doc = reproduction[0]["schemes"][scheme]
+        assert doc["J_x"] == pytest.approx(jx, rel=1e-12)
+        assert doc["J_e"] == pytest.approx(je, rel=1e-12)
+
+
+def test_error_bound_holds_along_the_runs(paper_table):
+    """The true error stays in the ellipsoid the agents track: eᵀ𝐏e ≤ ρ at every step."""
+    from coalenv.experiment import reproduce
+    from coalenv.model import observer_matrix
+
+    pb = observer_matrix(paper_table.config)
+    for tr in reproduce(paper_table).values():
+        ee = np.einsum("ki,ij,kj->k", tr.E, pb, tr.E)
+        assert np.all(ee <= tr.rho * (1 + 1e-9) + 1e-12)
+        assert tr.rho[0] == pytest.approx(400.0)
+
+
+def test_per_candidate_rho_keeps_every_link(paper_table):
+    from coalenv.experiment import lmi_chooser, paper_initial_condition, run_closed_loop
+
+    x0, xhat0 = paper_initial_condition()
+    chooser = lmi_chooser(paper_table, rho_mode="per_candidate")
+    first = run_closed_loop(paper_table, chooser, x0, xhat0, 2000)
+    again = run_closed_loop(paper_table, chooser, x0, xhat0, 2000)  # the chooser resets at k = 0
+    assert first.topologies == [7] * 20 and again.topologies == first.topologies
+    with pytest.raises(ValueError, match="rho_mode"):
+        lmi_chooser(paper_table, rho_mode="both")
+
+
+@pytest.mark.parametrize("horizon", ["0", "-1", "0.004", "nan", "inf"])
+def test_bad_horizon_is_a_clear_error(horizon, capsys):
+    assert main(["reproduce", "--horizon", horizon]) == 2
+    assert "horizon: expected a finite value >= Ts" in capsys.readouterr().err
+
+
+def test_bad_run_inputs(paper_table):
+    from coalenv.experiment import fixed_chooser, paper_initial_condition, run_closed_loop, run_periods
+
+    x0, xhat0 = paper_initial_condition()
+    ch = fixed_chooser(7)
+    with pytest.raises(ValueError, match=r"x0: expected a finite array of shape \(12,\)"):
+        run_periods(paper_table, ch, x0[:5], xhat0, 3)
+    with pytest.raises(ValueError, match="n_periods: expected an integer >= 1"):
+        run_periods(paper_table, ch, x0, xhat0, 0)
+    with pytest.raises(ValueError, match="horizon_steps"):
+        run_closed_loop(paper_table, ch, x0, xhat0, 0)
+    with pytest.raises(ValueError, match="u0"):
+        run_closed_loop(paper_table, ch, x0, xhat0, 10, u0=[np.nan] * 4)
+    with pytest.raises(ValueError, match="rho0"):
+        run_closed_loop(paper_table, ch, x0, xhat0, 10, rho0=-1.0)
+
+
+def test_free_links_do_not_crash_the_report(tmp_path, capsys):
+    cfg = tmp_path / "free.json"
+    cfg.write_text(json.dumps({"link_cost": 0.0}))
+    assert main(["reproduce", "--config", str(cfg), "--json", str(tmp_path / "r.json")]) == 0
+    out = capsys.readouterr().out
+    assert "[MISS] comm(coal) < 25% of comm(cen): nan" in out
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert doc["schemes"]["centralized"]["comm"] == 0.0
+
+
+def test_null_field_in_config_file(tmp_path, capsys):
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"tau": None}))
+    assert main(["design", "--config", str(cfg)]) == 2
+    assert "tau: expected a number" in capsys.readouterr().err

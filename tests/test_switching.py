@@ -91,3 +91,9 @@ def test_per_topology_rho_equals_scalar_calls(paper_table, rng):
     vec = rule.worst_case(xhat, u, rhos)
     one = [rule.worst_case(xhat, u, r)[i] for i, r in enumerate(rhos)]
     np.testing.assert_allclose(vec, one, rtol=1e-13)
+
+
+def test_negative_rho_is_an_error(paper_table):
+    rule = SwitchingRule(paper_table)
+    with pytest.raises(ValueError, match="rho: expected finite values >= 0"):
+        rule.worst_case(np.zeros(12), np.zeros(4), -1e-3)
