@@ -41,14 +41,13 @@ def median_time(fn, repeats: int) -> tuple[float, list[float]]:
     return statistics.median(times), times
 
 
-def cvxpy_design_all(cfg: PlatoonConfig, opt: DesignOptions) -> None:
-    from coalenv.design import design_topology
+def cvxpy_design_all(cfg: PlatoonConfig, opt: DesignOptions, table: GainTable) -> None:
+    """The three problems of every topology in plain cvxpy (analysis on ``table``'s gains)."""
     from coalenv.reference_cvxpy import analysis_cvxpy, controller_cvxpy, observer_cvxpy
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for m in range(8):
-            g = design_topology(cfg, m, opt)  # gains to analyse (its time is subtracted below)
+        for m, g in table.items():
             controller_cvxpy(cfg, m, opt)
             observer_cvxpy(cfg, m, opt)
             analysis_cvxpy(cfg, m, g.Kx, g.Ku, g.L, opt)
@@ -64,7 +63,7 @@ def main() -> None:
 
     def row(name: str, med: float, unit: str, target: str, note: str = "") -> None:
         scale = {"s": 1.0, "ms": 1e3, "us": 1e6}[unit]
-        print(f"{name:<58} median {med * scale:10.3f} {unit}   target {target} {note}")
+        print(f"{name:<58} {med * scale:10.3f} {unit}   target {target or '-'}  {note}")
         rows.append((name, f"{med * scale:.3f} {unit}", target, note))
 
     # 1. fresh design
@@ -73,15 +72,16 @@ def main() -> None:
     row("fresh design, 8 topologies, 1 process", d1, "s", "")
     row("fresh design, 8 topologies, 2 processes (default)", d2, "s", "<= 10 s", f"ratio 1p/2p {d1 / d2:.2f}")
     if not args.skip_cvxpy:
+        shipped = GainTable.load(SHIPPED_PATH, cfg)
         t0 = time.perf_counter()
-        cvxpy_design_all(cfg, DesignOptions(processes=1))
-        tc = time.perf_counter() - t0 - d1
+        cvxpy_design_all(cfg, DesignOptions(processes=1), shipped)
+        tc = time.perf_counter() - t0
         row(
             "plain cvxpy formulation, 8 topologies, 1 process",
             tc,
             "s",
             "",
-            f"ratio cvxpy/direct-2p {tc / d2:.1f}",
+            f"one run, not a median; ratio cvxpy/direct-1p {tc / d1:.1f}, cvxpy/direct-2p {tc / d2:.1f}",
         )
 
     # 2. load
@@ -146,7 +146,7 @@ def main() -> None:
         f"Machine: {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}, "
         f"{time.strftime('%Y-%m-%d')}. Medians; ratios are measured in the same run.",
         "",
-        "| measurement | median | target | note |",
+        "| measurement | median of runs | target | note |",
         "|---|---|---|---|",
     ]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
