@@ -44,9 +44,7 @@ class _Policy:
             table = base.gain_table
             layout = base.observation_layout
         except AttributeError:
-            raise TypeError(
-                "from_env: expected a coalenv env with `gain_table` and `observation_layout`"
-            ) from None
+            raise TypeError("from_env: expected a coalenv env with `gain_table` and `observation_layout`") from None
         fmt = getattr(base, "action_format", "discrete")
         return table, layout, fmt
 
@@ -72,8 +70,7 @@ class _Policy:
         batch = obs[None, :] if single else obs
         if batch.ndim != 2:
             raise ValueError(
-                f"observation: expected shape ({self.layout.size},) or (n, {self.layout.size})"
-                f" but found {obs.shape}"
+                f"observation: expected shape ({self.layout.size},) or (n, {self.layout.size}) but found {obs.shape}"
             )
         fields = self.layout.decode(batch)
         masks = np.array([self._decide(fields, i) for i in range(batch.shape[0])], dtype=np.int64)

@@ -130,9 +130,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         full = cmd + ["reproduce", "--json", f"{tmp}/r.json", "--plots", f"{tmp}/plots"]
         env = dict(os.environ)
-        rp, _ = median_time(
-            lambda: subprocess.run(full, check=True, capture_output=True, env=env), args.repeats
-        )
+        rp, _ = median_time(lambda: subprocess.run(full, check=True, capture_output=True, env=env), args.repeats)
         row("`coalenv reproduce --json --plots` end to end", rp, "s", "<= 15 s")
 
     out = ROOT / "benchmarks" / "results" / "design_speed.md"

@@ -19,5 +19,28 @@ __all__ = [
     "TopologyGains",
     "VerificationError",
     "design_gains",
+    "parallel_env",
 ]
 __version__ = "0.1.0"
+
+
+def _register() -> None:
+    """Register ``coalenv/Platoon-v0`` with Gymnasium (safe to repeat)."""
+    import gymnasium as gym
+
+    if "coalenv/Platoon-v0" not in gym.registry:
+        gym.register(
+            id="coalenv/Platoon-v0",
+            entry_point="coalenv.env:PlatoonEnv",
+            vector_entry_point="coalenv.vector_env:PlatoonVectorEnv",
+        )
+
+
+_register()
+
+
+def parallel_env(config: PlatoonConfig | None = None, **kwargs):
+    """The PettingZoo ``ParallelEnv`` in which every car asks for its own links."""
+    from .parallel_env import PlatoonParallelEnv
+
+    return PlatoonParallelEnv(config=config, **kwargs)

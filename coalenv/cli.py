@@ -65,8 +65,7 @@ def format_reproduction(summary: dict, config: PlatoonConfig) -> str:
     from .topology import paper_name
 
     lines = [
-        f"paper experiment, horizon {summary['horizon_steps']} steps "
-        f"({summary['horizon_steps'] * config.ts:g} s)",
+        f"paper experiment, horizon {summary['horizon_steps']} steps ({summary['horizon_steps'] * config.ts:g} s)",
         f"{'scheme':<14} {'J_x':>10} {'paper':>9} {'J_e':>8} {'paper':>8} {'comm':>9} {'links':>6}",
     ]
     for name, s in summary["schemes"].items():

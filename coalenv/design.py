@@ -299,9 +299,7 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
     # observer (Theorem 2 at every vertex)
     od = observer_data(config, g.mask)
     a_lam, e_omega, pbold = od.a_lam, od.e_omega, od.pbold
-    obs = min(
-        _rel_min_eig(m) for m in _observer_lmi(pbold, a_lam, pbold @ g.L, p.C, e_omega, g.beta, g.sigma)
-    )
+    obs = min(_rel_min_eig(m) for m in _observer_lmi(pbold, a_lam, pbold @ g.L, p.C, e_omega, g.beta, g.sigma))
     margins["observer"] = obs
     if obs < -OBSERVER_TOL:
         raise VerificationError(f"observer: Theorem 2 LMI violated (relative λ_min {obs:.3g})")
@@ -363,9 +361,7 @@ def design_topology(config: PlatoonConfig, mask: int, options: DesignOptions) ->
         margins = verify_topology(config, g)
     except VerificationError as exc:
         return f"verification: {exc}"
-    return TopologyGains(
-        mask, kx, ku, gain_l, pmat, pz, beta, sigma, status, margins, time.perf_counter() - t0
-    )
+    return TopologyGains(mask, kx, ku, gain_l, pmat, pz, beta, sigma, status, margins, time.perf_counter() - t0)
 
 
 def _worker(args: tuple[dict, dict, int]):

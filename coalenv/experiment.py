@@ -65,9 +65,7 @@ class Trajectory:
     @property
     def links_mean(self) -> float:
         """Mean number of links on, weighted by plant steps."""
-        steps = [
-            min(self.period_steps, len(self.t) - i * self.period_steps) for i in range(len(self.topologies))
-        ]
+        steps = [min(self.period_steps, len(self.t) - i * self.period_steps) for i in range(len(self.topologies))]
         return float(np.average([n_links_on(m) for m in self.topologies], weights=steps))
 
     def omega_peak(self) -> tuple[float, float]:
@@ -248,9 +246,7 @@ def lmi_chooser(table: GainTable, rho_mode: str = "active") -> Chooser:
     return choose_pc
 
 
-def reproduce(
-    table: GainTable, horizon_s: float = PAPER_HORIZON_S, rho_mode: str = "active"
-) -> dict[str, Trajectory]:
+def reproduce(table: GainTable, horizon_s: float = PAPER_HORIZON_S, rho_mode: str = "active") -> dict[str, Trajectory]:
     """Run the three schemes of the paper from its initial condition."""
     cfg = table.config
     x0, xhat0 = paper_initial_condition(cfg)

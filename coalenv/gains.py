@@ -121,8 +121,7 @@ class GainTable:
                 meta = json.loads(bytes(z["meta"]).decode())
                 if meta.get("format_version") != FORMAT_VERSION:
                     raise GainTableError(
-                        f"{path}: expected format version {FORMAT_VERSION} "
-                        f"but found {meta.get('format_version')}"
+                        f"{path}: expected format version {FORMAT_VERSION} but found {meta.get('format_version')}"
                     )
                 file_cfg = PlatoonConfig.from_dict(meta["config"])
                 file_opt = DesignOptions.from_dict(meta["options"])
@@ -148,12 +147,8 @@ class GainTable:
         except FileNotFoundError:
             raise GainTableError(f"{path}: no such gain-table file") from None
         except (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as exc:
-            raise GainTableError(
-                f"{path}: corrupt or truncated gain table ({type(exc).__name__}: {exc})"
-            ) from None
-        table = cls(
-            file_cfg, file_opt, dict(sorted(gains.items())), dropped, meta.get("design_time", 0.0), str(path)
-        )
+            raise GainTableError(f"{path}: corrupt or truncated gain table ({type(exc).__name__}: {exc})") from None
+        table = cls(file_cfg, file_opt, dict(sorted(gains.items())), dropped, meta.get("design_time", 0.0), str(path))
         if meta.get("fingerprint") != table.fingerprint:
             raise GainTableError(f"{path}: stored fingerprint does not match its own contents")
         if config is not None:
@@ -195,9 +190,7 @@ class GainTable:
                     f"{m['radius']:>9.2e} {g.beta:>7.4f} {g.sigma:>10.3e} {g.time:>5.2f}s"
                 )
             else:
-                lines.append(
-                    f"{mask:>5} {name:>6} {n_links_on(mask):>5} DROPPED: {self.dropped.get(mask, '?')}"
-                )
+                lines.append(f"{mask:>5} {name:>6} {n_links_on(mask):>5} DROPPED: {self.dropped.get(mask, '?')}")
         lines.append(f"total design time {self.design_time:.2f} s")
         return "\n".join(lines)
 
@@ -216,9 +209,7 @@ def cache_path(config: PlatoonConfig, options: DesignOptions) -> Path:
     return cache_dir() / f"gains-{fingerprint(config, options)}.npz"
 
 
-def design_table(
-    config: PlatoonConfig, options: DesignOptions | None = None, progress: bool = False
-) -> GainTable:
+def design_table(config: PlatoonConfig, options: DesignOptions | None = None, progress: bool = False) -> GainTable:
     """Design a fresh table (no cache).  Stops if the all-links topology fails."""
     options = options or DesignOptions()
     t0 = time.perf_counter()
@@ -226,8 +217,7 @@ def design_table(
     full = n_topologies(config) - 1
     if full in dropped:
         raise DesignError(
-            f"the topology with every link on (mask {full}) failed, so Assumption 1 "
-            f"cannot be met: {dropped[full]}"
+            f"the topology with every link on (mask {full}) failed, so Assumption 1 cannot be met: {dropped[full]}"
         )
     return GainTable(config, options, gains, dropped, time.perf_counter() - t0)
 

@@ -23,9 +23,7 @@ def _pyplot():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise ImportError(
-            "plots need matplotlib: pip install 'coalenv[plot]' (or pip install matplotlib)"
-        ) from None
+        raise ImportError("plots need matplotlib: pip install 'coalenv[plot]' (or pip install matplotlib)") from None
     return plt
 
 

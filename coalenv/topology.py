@@ -86,9 +86,7 @@ def paper_name(mask: int, config: PlatoonConfig | None = None) -> str:
     return f"mask{mask:0{max(1, config.n_links if config else 3)}b}"
 
 
-def structure_mask(
-    mask: int, config: PlatoonConfig, row_owner: np.ndarray, col_owner: np.ndarray
-) -> np.ndarray:
+def structure_mask(mask: int, config: PlatoonConfig, row_owner: np.ndarray, col_owner: np.ndarray) -> np.ndarray:
     """Boolean ``M_Λ`` pattern: entry (r, c) may be nonzero iff its owners share a coalition."""
     lab = coalition_labels(mask, config)
     return lab[np.asarray(row_owner)][:, None] == lab[np.asarray(col_owner)][None, :]

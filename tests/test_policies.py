@@ -75,10 +75,7 @@ def test_lmi_switcher_batch_matches_single(paper_table, rng):
     layout = _layout(paper_table)
     pol = LMISwitcher(paper_table, layout)
     obs = np.stack(
-        [
-            layout.encode(rng.normal(size=12) * 3, rng.normal(size=4), float(rng.uniform(0, 50)), 7, 0)
-            for _ in range(6)
-        ]
+        [layout.encode(rng.normal(size=12) * 3, rng.normal(size=4), float(rng.uniform(0, 50)), 7, 0) for _ in range(6)]
     )
     batch = pol.predict(obs)[0]
     single = [int(pol.predict(o)[0]) for o in obs]
