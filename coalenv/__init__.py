@@ -41,6 +41,6 @@ _register()
 
 def parallel_env(config: PlatoonConfig | None = None, **kwargs):
     """The PettingZoo ``ParallelEnv`` in which every car asks for its own links."""
-    from .parallel_env import PlatoonParallelEnv
+    from .parallel import PlatoonParallelEnv
 
     return PlatoonParallelEnv(config=config, **kwargs)

@@ -355,6 +355,7 @@ class PlatoonEnv(gym.Env):
         self._fused = np.concatenate([m.gram[:, 0], m.gram[:, 1], phi_phi, m.phi_t, m.phi_t @ m_obs], axis=2)
         self._nxi = m.n_xi
         self._fast = not (self.options.disturbed or self.options.integrator == "steps")
+
         self._bits = [row.copy() for row in self.model.bits]
         self._sl_top = sl["topology"]
         self._rho_a = m.rho_a.tolist()
@@ -411,6 +412,21 @@ class PlatoonEnv(gym.Env):
         mask = action if (type(action) is int and 0 <= action < self.n_topologies) else self._mask_of(action)
         if not self._valid[mask]:
             self._mask_of(mask)  # raises with the reason the topology was dropped
+        obs, reward, diverged, truncated, info = self._advance(mask)
+        if obs is None:
+            obs = self._obs()
+        else:
+            obs[self._sl_top] = self._bits[mask]
+            obs[self._i_rho] = self._rho * self._rho_scale
+            obs[self._i_logrho] = math.log(self._rho + 1e-12) / 16.0
+            obs[self._i_time] = self._k / self.horizon_steps
+        return obs, reward, diverged, truncated, info
+
+    def _advance(self, mask: int):
+        """Advance one period with a valid topology; the observation is left to the caller.
+
+        Returns ``(obs_linear_part or None, reward, terminated, truncated, info)``.
+        """
         cert = None
         if self._info_certificate:
             r = self.certificate_bounds()
@@ -453,13 +469,6 @@ class PlatoonEnv(gym.Env):
         }
         if cert is not None:
             info["r"], info["keeps_certificate"] = cert
-        if obs is None:
-            obs = self._obs()
-        else:
-            obs[self._sl_top] = self._bits[mask]
-            obs[self._i_rho] = rho * self._rho_scale
-            obs[self._i_logrho] = math.log(rho + 1e-12) / 16.0
-            obs[self._i_time] = k / self.horizon_steps
         return obs, -total / self._reward_scale, diverged, truncated, info
 
     def _period_steps(self, xi0: np.ndarray, mask: int):
@@ -467,7 +476,10 @@ class PlatoonEnv(gym.Env):
         m = self.model
         cfg = self.config
         a0, w, v = draw_disturbance(self.np_random, cfg, self.options, self._k)
-        xi, jx, je = m.steps(xi0, mask, a0, w, v)
+        xi, acc = m.steps_weighted(xi0, mask, a0, w, v)
+        nxu = cfg.n_x + cfg.n_u
+        jx, je = float(acc[:nxu].sum()), float(acc[nxu:].sum())
+        self._last_car_costs = np.bincount(m.owner, weights=acc, minlength=cfg.n_cars)
         rho = self._rho
         beta, sigma = float(m.beta[mask]), float(m.sigma[mask])
         for _ in range(cfg.period_steps):

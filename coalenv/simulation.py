@@ -60,6 +60,8 @@ class EnvModel:
     coalitions: list  # per mask: tuple of tuples
     gains_l: np.ndarray  # (M, nx, ny)
     b0: np.ndarray  # (nx,)
+    stage_weights: np.ndarray  # (nξ,): diag of Q_Λ = diag(Q_x, R, Q_e)
+    owner: np.ndarray  # (nξ,): the car (0-based) that owns each variable of ξ
 
     @classmethod
     def build(cls, table: GainTable) -> EnvModel:
@@ -121,6 +123,8 @@ class EnvModel:
             coalitions=[tuple(coalitions(m, cfg)) for m in range(m_all)],
             gains_l=gains_l,
             b0=leader_input_column(cfg),
+            stage_weights=w_all,
+            owner=owner,
         )
 
     @property
@@ -145,19 +149,28 @@ class EnvModel:
     ) -> tuple[np.ndarray, float, float]:
         """One period step by step with leader input ``a0 (T,)``, process noise ``w (T, nx)``
         and measurement noise ``v (T, ny)`` (None = off)."""
+        xi, acc = self.steps_weighted(xi, mask, a0, w, v)
+        nx, nu = self.config.n_x, self.config.n_u
+        return xi, float(acc[: nx + nu].sum()), float(acc[nx + nu :].sum())
+
+    def steps_weighted(
+        self,
+        xi: np.ndarray,
+        mask: int,
+        a0: np.ndarray,
+        w: np.ndarray | None,
+        v: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Like `steps`, returning the stage cost summed per variable of ``ξ`` (shape ``(nξ,)``)."""
         cfg = self.config
         nx, nu = cfg.n_x, cfg.n_u
         a = self.amat[mask]
         gl = self.gains_l[mask]
-        qx, r, qe = cfg.q_x, cfg.r, cfg.q_e
-        jx = je = 0.0
+        wvec = self.stage_weights
+        acc = np.zeros_like(xi)
         xi = xi.copy()
         for k in range(cfg.period_steps):
-            x = xi[:nx]
-            u = xi[nx : nx + nu]
-            e = xi[nx + nu :]
-            jx += qx * float(x @ x) + r * float(u @ u)
-            je += qe * float(e @ e)
+            acc += wvec * xi * xi
             nxt = a @ xi
             if a0[k] != 0.0:
                 d = self.b0 * a0[k]
@@ -169,7 +182,7 @@ class EnvModel:
             if v is not None:
                 nxt[nx + nu :] += gl @ v[k]  # x̂ gets L v; u reacts one step later
             xi = nxt
-        return xi, jx, je
+        return xi, acc
 
     # ------------------------------------------------------------- batches
     def jump_batch(self, xis: np.ndarray, masks_: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
