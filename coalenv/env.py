@@ -294,6 +294,7 @@ class PlatoonEnv(gym.Env):
         self._info_certificate = self.options.info_certificate
         self._reward_scale = self.options.reward_scale
         self._period = cfg.period_steps
+        self._discrete = self.action_format == "discrete"
         self._coal = self.model.coalitions
         self._rule = None
         self._xi = None
@@ -409,7 +410,8 @@ class PlatoonEnv(gym.Env):
     def step(self, action: Any):
         if self._done:
             raise RuntimeError("step() called after the episode ended; call reset() first")
-        mask = action if (type(action) is int and 0 <= action < self.n_topologies) else self._mask_of(action)
+        fast = self._discrete and type(action) is int and 0 <= action < self.n_topologies
+        mask = action if fast else self._mask_of(action)
         if not self._valid[mask]:
             self._mask_of(mask)  # raises with the reason the topology was dropped
         obs, reward, diverged, truncated, info = self._advance(mask)

@@ -1,0 +1,89 @@
+import warnings
+
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+import coalenv
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [{}, {"reward": "local"}, {"link_rule": "either", "leader": "sine", "process_noise": 0.01}],
+)
+def test_pettingzoo_api_and_seed_tests(kw):
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="reset options: ignoring unknown")
+        parallel_api_test(coalenv.parallel_env(**kw), num_cycles=50)
+        parallel_seed_test(lambda: coalenv.parallel_env(**kw), num_cycles=50)
+
+
+def test_link_rules():
+    both = coalenv.parallel_env()
+    either = coalenv.parallel_env(link_rule="either")
+    one = np.array([1, 1])
+    acts = {a: one for a in both.possible_agents}
+    assert both.topology_of(acts) == either.topology_of(acts) == 0b111
+    # car 2's first link is {1, 2}, its second {2, 3}
+    half = {**acts, "car_2": np.array([0, 1])}
+    assert both.topology_of(half) == 0b110 and either.topology_of(half) == 0b111
+    none = {a: np.zeros(2, dtype=int) for a in both.possible_agents}
+    assert both.topology_of({**none, "car_1": np.array([1, 0])}) == 0
+    assert either.topology_of({**none, "car_1": np.array([1, 0])}) == 0b001
+    with pytest.raises(ValueError, match="missing an action for car_3"):
+        both.topology_of({k: v for k, v in acts.items() if k != "car_3"})
+    with pytest.raises(ValueError, match=r"actions\['car_1'\]: expected an element of MultiBinary\(2\)"):
+        both.topology_of({**acts, "car_1": np.array([2, 0])})
+
+
+@pytest.mark.parametrize("disturbed", [False, True])
+def test_local_rewards_sum_to_the_team_reward(disturbed):
+    kw = {"process_noise": 0.01, "leader": "random"} if disturbed else {}
+    loc = coalenv.parallel_env(reward="local", **kw)
+    team = coalenv.parallel_env(**kw)
+    loc.reset(seed=4)
+    team.reset(seed=4)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        acts = {a: rng.integers(0, 2, size=2) for a in loc.agents}
+        _, rl, *_ = loc.step(acts)
+        _, rt, *_ = team.step(acts)
+        assert sum(rl.values()) == pytest.approx(rt["car_1"], rel=1e-10)
+        assert len(set(rt.values())) == 1
+        if not loc.agents:
+            break
+
+
+def test_observation_content_follows_the_coalition():
+    env = coalenv.parallel_env()
+    obs, _ = env.reset(seed=0)
+    n = 4
+    st = env._env.state
+    acts = {a: np.array([1, 1]) for a in env.agents}
+    acts["car_3"] = np.array([1, 0])  # car 3 refuses link {3, 4}: coalitions {1,2,3}, {4}
+    obs, *_ = env.step(acts)
+    st = env._env.state
+    assert st["topology"] == 0b011
+    members = obs["car_1"][7 + 4 * n : 7 + 5 * n]
+    np.testing.assert_array_equal(members, [1, 1, 1, 0])
+    np.testing.assert_array_equal(obs["car_4"][7 + 4 * n : 7 + 5 * n], [0, 0, 0, 1])
+    # car 1 sees car 3's estimate, car 4 does not
+    np.testing.assert_allclose(obs["car_1"][7 + 8 : 7 + 11], st["xhat"][6:9] / 4, rtol=1e-12)
+    assert np.all(obs["car_4"][7 + 8 : 7 + 12] == 0)
+    np.testing.assert_allclose(obs["car_4"][:3], st["xhat"][9:12] / 4, rtol=1e-12)
+    np.testing.assert_array_equal(obs["car_2"][7 + 5 * n : 7 + 6 * n], [0, 1, 0, 0])  # id
+    np.testing.assert_array_equal(obs["car_3"][7 + 6 * n :], [1, 0])  # own links on
+    assert env.observation_space("car_1") is env.observation_space("car_1")
+    for a in env.possible_agents:
+        assert env.observation_space(a).contains(obs[a])
+
+
+def test_episode_ends_for_all_agents():
+    env = coalenv.parallel_env(horizon_s=2.0)
+    env.reset(seed=0)
+    acts = {a: np.array([1, 1]) for a in env.agents}
+    env.step(acts)
+    _, _, te, tr, _ = env.step(acts)
+    assert all(tr.values()) and not any(te.values()) and env.agents == []
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(acts)
