@@ -207,11 +207,11 @@ class PlatoonEnv(gym.Env):
     |---|---|---|
     | x̂ | 3N | state estimate ``[Δd_i, Δv_i, a_i]`` per car (× 1/4) |
     | u | N | inputs (× 1/8) |
+    | x | 3N | true state (× 1/4), only with ``observe="true"`` (privileged) |
     | ρ | 1 | bound of the estimation-error ellipsoid ``eᵀ𝐏e ≤ ρ`` (× 1/256) |
     | log ρ | 1 | ``ln(ρ + 1e-12) / 16`` |
-    | topology | L | link bits of the current topology |
     | time | 1 | ``k / horizon`` |
-    | x | 3N | true state (× 1/4), only with ``observe="true"`` (privileged) |
+    | topology | L | link bits of the current topology |
 
     ## Rewards
 
@@ -295,6 +295,7 @@ class PlatoonEnv(gym.Env):
         self._reward_scale = self.options.reward_scale
         self._period = cfg.period_steps
         self._discrete = self.action_format == "discrete"
+        self._obs_replaced = False
         self._coal = self.model.coalitions
         self._rule = None
         self._xi = None
@@ -358,11 +359,26 @@ class PlatoonEnv(gym.Env):
         self._fast = not (self.options.disturbed or self.options.integrator == "steps")
 
         self._bits = [row.copy() for row in self.model.bits]
+        self._bit_lists = [row.tolist() for row in self.model.bits]
+        assert self._i_logrho == self._i_rho + 1 and self._i_time == self._i_rho + 2
+        assert sl["topology"].start == self._i_rho + 3 and sl["topology"].stop == lay.size
         self._sl_top = sl["topology"]
         self._rho_a = m.rho_a.tolist()
         self._rho_b = m.rho_b.tolist()
         self._comm = m.link_cost_period.tolist()
         self._valid = m.valid.tolist()
+
+    def replace_observation_map(self, maps: np.ndarray) -> None:
+        """Make `_advance` return ``ξ_T @ maps[mask]`` instead of this env's observation.
+
+        For wrappers whose observations are linear in the next state (the
+        PettingZoo env): the map rides in the step's one matrix product.
+        ``maps`` has shape ``(2^L, nξ, E)``.
+        """
+        n = self._nxi
+        extra = np.einsum("mij,mjk->mik", self.model.phi_t, maps)
+        self._fused = np.concatenate([self._fused[:, :, : 4 * n], extra], axis=2)
+        self._obs_replaced = True
 
     def _obs(self) -> np.ndarray:
         obs = self._xi @ self._m_obs
@@ -415,13 +431,16 @@ class PlatoonEnv(gym.Env):
         if not self._valid[mask]:
             self._mask_of(mask)  # raises with the reason the topology was dropped
         obs, reward, diverged, truncated, info = self._advance(mask)
-        if obs is None:
+        if obs is None or self._obs_replaced:
             obs = self._obs()
-        else:
-            obs[self._sl_top] = self._bits[mask]
-            obs[self._i_rho] = self._rho * self._rho_scale
-            obs[self._i_logrho] = math.log(self._rho + 1e-12) / 16.0
-            obs[self._i_time] = self._k / self.horizon_steps
+        else:  # ρ, log ρ, time and the link bits are the contiguous tail
+            rho = self._rho
+            obs[self._i_rho :] = [
+                rho * self._rho_scale,
+                math.log(rho + 1e-12) / 16.0,
+                self._k / self.horizon_steps,
+                *self._bit_lists[mask],
+            ]
         return obs, reward, diverged, truncated, info
 
     def _advance(self, mask: int):

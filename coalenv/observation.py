@@ -10,11 +10,11 @@ slice           length    content
 ==============  ========  ==========================================
 ``xhat``        3N        ``x̂ · 2^-2``
 ``u``           N         ``u · 2^-3``
+``x`` (opt.)    3N        true state ``x · 2^-2`` (privileged, ablations)
 ``rho``         1         ``ρ · 2^-8``
 ``log_rho``     1         ``ln(ρ + 1e-12) / 16``
-``topology``    L         link bits of the current topology (0/1)
 ``time``        1         ``k / horizon_steps``
-``x`` (opt.)    3N        true state ``x · 2^-2`` (privileged, ablations)
+``topology``    L         link bits of the current topology (0/1)
 ==============  ========  ==========================================
 
 The scales are powers of two, so `ObservationLayout.decode` returns
@@ -51,13 +51,15 @@ class ObservationLayout:
     @property
     def slices(self) -> dict[str, slice]:
         nx, nu, nl = 3 * self.n_cars, self.n_cars, self.n_links
+        fields = [("xhat", nx), ("u", nu)]
+        if self.privileged:
+            fields.append(("x", nx))
+        fields += [("rho", 1), ("log_rho", 1), ("time", 1), ("topology", nl)]
         out = {}
         i = 0
-        for name, k in (("xhat", nx), ("u", nu), ("rho", 1), ("log_rho", 1), ("topology", nl), ("time", 1)):
+        for name, k in fields:
             out[name] = slice(i, i + k)
             i += k
-        if self.privileged:
-            out["x"] = slice(i, i + nx)
         return out
 
     @property

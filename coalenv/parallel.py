@@ -98,6 +98,7 @@ class PlatoonParallelEnv(ParallelEnv):
             self._slots.append(((a - 1, self._own_links[a - 1].index(k)), (b - 1, self._own_links[b - 1].index(k))))
         self._slot_list = [(1 << k, sa, sb) for k, (sa, sb) in enumerate(self._slots)]
         self._build_observation_maps()
+        self._env.replace_observation_map(self._maps)
         m = self._env.model
         owner = m.owner
         self._car_weights = [np.where(owner == i, m.stage_weights, 0.0) for i in range(n)]
@@ -175,10 +176,13 @@ class PlatoonParallelEnv(ParallelEnv):
         self._obs_low, self._obs_high = low, high
 
     # ------------------------------------------------------------- helpers
-    def _observations(self) -> dict[str, np.ndarray]:
+    def _observations(self, linear: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Every car's observation; ``linear`` is ``ξ @ maps[mask]`` when the step computed it."""
         env = self._env
         mask = env._topology
-        o = (env._xi @ self._maps[mask]).reshape(self.config.n_cars, self.obs_size)
+        if linear is None:
+            linear = env._xi @ self._maps[mask]
+        o = linear.reshape(self.config.n_cars, self.obs_size)
         o += self._const[mask]
         rho = env._rho
         o[:, 4:7] = (rho * RHO_SCALE, math.log(rho + 1e-12) / 16.0, env._k / env.horizon_steps)
@@ -232,8 +236,8 @@ class PlatoonParallelEnv(ParallelEnv):
         if not env._valid[mask]:
             env._mask_of(mask)  # raises with the reason the topology was dropped
         xi0 = env._xi
-        _, reward, term, trunc, info = env._advance(mask)
-        obs = self._observations()
+        linear, reward, term, trunc, info = env._advance(mask)
+        obs = self._observations(linear)
         if self.reward_mode == "team":
             rewards = dict.fromkeys(self.agents, reward)
         else:
