@@ -1,4 +1,8 @@
-"""The ``coalenv`` console command."""
+"""coalenv: certified topology-switching coalitional control of a vehicle platoon.
+
+Commands: `reproduce` runs the paper's experiment on the shipped certified
+gain table; `design` designs and certifies the gain table of a config.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +13,9 @@ import time
 from pathlib import Path
 
 from .config import DesignOptions, PlatoonConfig
+
+#: Longest horizon `coalenv reproduce` accepts [s] (1000 s takes about 4 s).
+MAX_HORIZON_S = 3600.0
 
 
 def _load_config(path: str | None) -> PlatoonConfig:
@@ -68,6 +75,8 @@ def format_reproduction(summary: dict, config: PlatoonConfig) -> str:
         f"paper experiment, horizon {summary['horizon_steps']} steps ({summary['horizon_steps'] * config.ts:g} s)",
         f"{'scheme':<14} {'J_x':>10} {'paper':>9} {'J_e':>8} {'paper':>8} {'comm':>9} {'links':>6}",
     ]
+    if summary["horizon_steps"] != 2000:
+        lines.insert(1, "note: the paper's numbers are for its full run (reproduced here with 20 s)")
     for name, s in summary["schemes"].items():
         pr = PAPER_RESULTS[name]
         lines.append(
@@ -87,6 +96,14 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from .gains import GainTable, design_gains
 
     t0 = time.perf_counter()
+    if MAX_HORIZON_S < args.horizon < float("inf"):  # nan and inf are reported by reproduce()
+        raise ValueError(f"horizon: expected at most {MAX_HORIZON_S:g} s but found {args.horizon!r}")
+    for path in (args.plots, args.json and str(Path(args.json).parent)):
+        if path:  # fail before the run when an output folder cannot be made
+            try:
+                Path(path).mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise OSError(f"{path}: cannot create the output folder ({exc.strerror or exc})") from None
     if args.plots:
         from .plotting import _pyplot
 
@@ -114,21 +131,30 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="coalenv", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="coalenv", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("design", help="design and certify the gain table of a config")
     d.add_argument("--config", help="PlatoonConfig as .json/.yml (default: the paper's)")
     d.add_argument("--out", help="write the table to this .npz")
     d.add_argument("--json", help="write the design report as JSON")
-    d.add_argument("--processes", type=int, default=DesignOptions().processes)
-    d.add_argument("--no-progress", action="store_true")
+    d.add_argument(
+        "--processes",
+        type=int,
+        default=DesignOptions().processes,
+        help="worker processes for the design (default %(default)s; 1 = in this process)",
+    )
+    d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.set_defaults(func=cmd_design)
 
     r = sub.add_parser("reproduce", help="the paper's experiment: table, JSON and figures")
     r.add_argument("--json", help="write the results as JSON")
     r.add_argument("--plots", help="write the four figures (PNG) to this folder")
-    r.add_argument("--horizon", type=float, default=20.0, help="horizon in seconds (default 20)")
+    r.add_argument(
+        "--horizon", type=float, default=20.0, help=f"horizon in seconds (default 20, at most {MAX_HORIZON_S:g})"
+    )
     r.add_argument("--config", help="PlatoonConfig as .json/.yml (N must be 4)")
     r.add_argument("--table", help="use this gain-table .npz instead of the shipped/cached one")
     r.set_defaults(func=cmd_reproduce)

@@ -302,15 +302,29 @@ class DesignOptions:
         return cls(**data)
 
 
+CONFIG_SUFFIXES = (".json", ".yml", ".yaml")
+
+
 def _read_mapping(path: str | Path, what: str) -> dict[str, Any]:
     p = Path(path)
-    text = p.read_text()
+    if p.suffix not in CONFIG_SUFFIXES:
+        raise ConfigError(f"{path}: expected a file ending in one of {CONFIG_SUFFIXES}")
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
     if p.suffix in (".yml", ".yaml"):
         import yaml
 
-        data = yaml.safe_load(text)
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
     else:
-        data = json.loads(text)
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping of {what} fields")
     return data

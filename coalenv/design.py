@@ -384,6 +384,9 @@ def design_all(
     opt["processes"] = 1
     jobs = [(config.to_dict(), opt, m) for m in todo]
     results = None
+    if options.processes > 1 and len(todo) > 1 and _importing_main_in_a_worker():
+        # a spawned worker re-runs an unguarded script: leave quietly, the parent designs serially
+        raise SystemExit(1)
     if options.processes > 1 and len(todo) > 1:
         from concurrent.futures.process import BrokenProcessPool
 
@@ -413,6 +416,14 @@ def design_all(
         else:
             gains[mask] = res
     return dict(sorted(gains.items())), dict(sorted(dropped.items()))
+
+
+def _importing_main_in_a_worker() -> bool:
+    """True inside a spawned process that is still importing the parent's main module."""
+    import multiprocessing as mp
+
+    # set by multiprocessing's spawn while the child unpickles its preparation data
+    return bool(getattr(mp.current_process(), "_inheriting", False))
 
 
 def _run_parallel(jobs, processes: int, bar):

@@ -147,7 +147,10 @@ class GainTable:
         except FileNotFoundError:
             raise GainTableError(f"{path}: no such gain-table file") from None
         except (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as exc:
-            raise GainTableError(f"{path}: corrupt or truncated gain table ({type(exc).__name__}: {exc})") from None
+            why = str(exc)
+            if "pickle" in why:  # numpy's advice to unpickle does not apply: never done here
+                why = "not a numpy .npz archive"
+            raise GainTableError(f"{path}: corrupt or truncated gain table ({type(exc).__name__}: {why})") from None
         table = cls(file_cfg, file_opt, dict(sorted(gains.items())), dropped, meta.get("design_time", 0.0), str(path))
         if meta.get("fingerprint") != table.fingerprint:
             raise GainTableError(f"{path}: stored fingerprint does not match its own contents")
@@ -176,7 +179,7 @@ class GainTable:
             f"{len(self.gains)}/{n_topologies(cfg)} topologies certified "
             f"(fingerprint {self.fingerprint}, source {self.source})",
             f"{'mask':>5} {'name':>6} {'links':>5} {'status (ctrl/obs/ana)':<34} "
-            f"{'m_ctrl':>9} {'m_obs':>9} {'m_ana':>9} {'1-rad':>9} {'beta':>7} {'sigma':>10} {'time':>6}",
+            f"{'m_ctrl':>9} {'m_obs':>9} {'m_ana':>9} {'1-rad':>9} {'beta':>9} {'sigma':>10} {'time':>6}",
         ]
         for mask in range(n_topologies(cfg)):
             name = paper_name(mask, cfg)
@@ -187,7 +190,7 @@ class GainTable:
                 lines.append(
                     f"{mask:>5} {name:>6} {n_links_on(mask):>5} {st:<34} "
                     f"{m['controller']:>9.2e} {m['observer']:>9.2e} {m['analysis']:>9.2e} "
-                    f"{m['radius']:>9.2e} {g.beta:>7.4f} {g.sigma:>10.3e} {g.time:>5.2f}s"
+                    f"{m['radius']:>9.2e} {g.beta:>9.6f} {g.sigma:>10.3e} {g.time:>5.2f}s"
                 )
             else:
                 lines.append(f"{mask:>5} {name:>6} {n_links_on(mask):>5} DROPPED: {self.dropped.get(mask, '?')}")

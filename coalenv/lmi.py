@@ -167,7 +167,7 @@ class Problem:
 
         The fallbacks (`FALLBACK_SETTINGS`) change only how Clarabel factors
         the problem, never the problem; the status string then records every
-        try, e.g. ``"NumericalError -> Solved"``.
+        try, e.g. ``"NumericalError (retry: Solved)"``.
         """
         res = self._solve_once(tol, max_iter, overrides)
         tries = [res.status]
@@ -178,7 +178,7 @@ class Problem:
             res = self._solve_once(tol, max_iter, {**overrides, **fb})
             tries.append(res.status)
             total += res.time
-        status = " -> ".join(tries)
+        status = tries[0] + "".join(f" (retry: {t})" for t in tries[1:])
         return SolveResult(status=status, x=res.x, time=total, iterations=res.iterations)
 
     def _solve_once(self, tol: float, max_iter: int, overrides: dict) -> SolveResult:
@@ -286,7 +286,7 @@ class SolveResult:
     @property
     def ok(self) -> bool:
         """Whether the last try's status is accepted (see `status_ok`)."""
-        return status_ok(self.status.split(" -> ")[-1])
+        return status_ok(self.status.rsplit("(retry: ", 1)[-1].rstrip(")"))
 
 
 def status_ok(status: str) -> bool:

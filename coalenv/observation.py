@@ -77,6 +77,10 @@ class ObservationLayout:
     ) -> np.ndarray:
         if not (np.isfinite(rho) and rho >= 0):
             raise ValueError(f"rho: expected a finite value >= 0 but found {rho!r}")
+        nx, nu = 3 * self.n_cars, self.n_cars
+        for name, v, n in (("xhat", xhat, nx), ("u", u, nu)) + ((("x", x, nx),) if x is not None else ()):
+            if np.shape(v) != (n,):
+                raise ValueError(f"{name}: expected shape ({n},) for N = {self.n_cars} but found {np.shape(v)}")
         s = self.slices
         obs = np.zeros(self.size)
         obs[s["xhat"]] = np.asarray(xhat) * X_SCALE
