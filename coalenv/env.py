@@ -456,7 +456,7 @@ class PlatoonEnv(gym.Env):
         if self._fast:
             n = self._nxi
             y = xi0 @ self._fused[mask]
-            jx, je, norm2 = (y[: 3 * n].reshape(3, n) @ xi0).tolist()
+            jx, je, norm2 = np.dot(y[: 3 * n].reshape(3, n), xi0).tolist()
             xi = y[3 * n : 4 * n]
             obs = y[4 * n :]
             rho = self._rho_a[mask] * self._rho + self._rho_b[mask]

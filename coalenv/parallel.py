@@ -194,9 +194,16 @@ class PlatoonParallelEnv(ParallelEnv):
             rows = [actions[a] for a in self.possible_agents]
         except KeyError as exc:
             raise ValueError(f"actions: missing an action for {exc.args[0]}") from None
-        r = [row.tolist() if type(row) is np.ndarray else row for row in rows]
         d = self.max_degree
-        if not all(type(x) is list and len(x) == d and set(x) <= {0, 1} for x in r):
+        r = []
+        ok = True
+        for row in rows:
+            x = row.tolist() if type(row) is np.ndarray else row
+            if type(x) is not list or len(x) != d or not (x.count(0) + x.count(1) == d):
+                ok = False
+                break
+            r.append(x)
+        if not ok:
             for agent, row in zip(self.possible_agents, rows):
                 a = np.asarray(row)
                 if a.shape != (d,) or not np.all((a == 0) | (a == 1)):
@@ -238,13 +245,14 @@ class PlatoonParallelEnv(ParallelEnv):
         xi0 = env._xi
         linear, reward, term, trunc, info = env._advance(mask)
         obs = self._observations(linear)
+        agents = self.agents
         if self.reward_mode == "team":
-            rewards = dict.fromkeys(self.agents, reward)
+            rewards = dict.fromkeys(agents, reward)
         else:
             rewards = self._local_rewards(xi0, mask, info)
-        terms = dict.fromkeys(self.agents, term)
-        truncs = dict.fromkeys(self.agents, trunc)
-        infos = dict.fromkeys(self.agents, info)  # one info dict, shared by every car
+        terms = dict.fromkeys(agents, term)
+        truncs = dict.fromkeys(agents, trunc)
+        infos = dict.fromkeys(agents, info)  # one info dict, shared by every car
         if term or trunc:
             self.agents = []
         return obs, rewards, terms, truncs, infos
