@@ -25,7 +25,7 @@ __version__ = "0.1.0"
 
 
 def _register() -> None:
-    """Register ``coalenv/Platoon-v0`` with Gymnasium (safe to repeat)."""
+    """Register ``coalenv/Platoon-v0`` with Gymnasium and PettingZoo (safe to repeat)."""
     import gymnasium as gym
 
     if "coalenv/Platoon-v0" not in gym.registry:
@@ -34,6 +34,14 @@ def _register() -> None:
             entry_point="coalenv.env:PlatoonEnv",
             vector_entry_point="coalenv.vector_env:PlatoonVectorEnv",
         )
+
+    try:  # PettingZoo >= 1.25 has a registry of its own
+        import pettingzoo
+
+        if hasattr(pettingzoo, "parallel_registry") and "coalenv/Platoon-v0" not in pettingzoo.parallel_registry:
+            pettingzoo.register("parallel", "coalenv/Platoon-v0", entry_point="coalenv.parallel:PlatoonParallelEnv")
+    except ImportError:  # pragma: no cover - pettingzoo is a core dependency
+        pass
 
 
 _register()

@@ -87,3 +87,11 @@ def test_episode_ends_for_all_agents():
     assert all(tr.values()) and not any(te.values()) and env.agents == []
     with pytest.raises(RuntimeError, match="call reset"):
         env.step(acts)
+
+
+def test_registered_in_the_pettingzoo_registry():
+    import pettingzoo
+
+    coalenv._register()  # repeated registration neither warns nor replaces
+    env = pettingzoo.make("parallel", "coalenv/Platoon-v0", reward="local")
+    assert type(env).__name__ == "PlatoonParallelEnv" and env.reward_mode == "local"
