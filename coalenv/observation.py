@@ -103,7 +103,8 @@ class ObservationLayout:
         s = self.slices
         bits = np.rint(obs[..., s["topology"]]).astype(np.int64)
         weights = 1 << np.arange(self.n_links, dtype=np.int64)
-        return {
+        extra = {"x": obs[..., s["x"]] / X_SCALE} if self.privileged else {}
+        return extra | {
             "xhat": obs[..., s["xhat"]] / X_SCALE,
             "u": obs[..., s["u"]] / U_SCALE,
             "rho": obs[..., s["rho"].start] / RHO_SCALE,
