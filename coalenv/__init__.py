@@ -34,6 +34,8 @@ def _register() -> None:
             entry_point="coalenv.env:PlatoonEnv",
             vector_entry_point="coalenv.vector_env:PlatoonVectorEnv",
         )
+    if "coalenv/PlatoonShielded-v0" not in gym.registry:
+        gym.register(id="coalenv/PlatoonShielded-v0", entry_point="coalenv.shield:make_shielded")
 
     try:  # PettingZoo >= 1.25 has a registry of its own
         import pettingzoo

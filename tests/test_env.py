@@ -235,3 +235,25 @@ def test_render_rgb_array():
     assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3 and img.shape[0] > 100
     assert img.std() > 0  # something was drawn
     env.close()
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), actions=st.lists(st.integers(0, 7), min_size=1, max_size=20))
+def test_shield_never_applies_a_topology_that_breaks_the_certificate(seed, actions):
+    env = gym.make("coalenv/PlatoonShielded-v0")
+    base = env.unwrapped
+    env.reset(seed=seed)
+    for a in actions:
+        r = base.certificate_bounds()
+        current = base.state["topology"]
+        _, _, te, tr, info = env.step(a)
+        applied = info["topology"]
+        assert r[applied] <= r[current]
+        assert info["shielded"] == (not r[a] <= r[current]) and info["requested_topology"] == a
+        assert applied == (a if not info["shielded"] else current)
+        if te or tr:
+            break

@@ -1,0 +1,134 @@
+"""Shared pieces of `coalenv train` and `coalenv evaluate`: names, seeds, configs, envs."""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from coalenv.config import ConfigError, PlatoonConfig, _read_mapping
+from coalenv.env import EnvOptions, PlatoonEnv, sample_initial_state
+
+ALGOS = ("ppo", "a2c", "dqn")
+ENV_IDS = ("coalenv/Platoon-v0", "coalenv/PlatoonShielded-v0", "coalenv/PlatoonMA-v0")
+HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
+
+#: Tags of the random streams behind the validation and held-out initial states. Training
+#: seeds its envs with plain integers (SeedSequence(seed)); these streams are
+#: SeedSequence([tag, seed]), which no integer seed reproduces.
+VALIDATION_TAG = 0x56A1_1D
+HELDOUT_TAG = 0x7E57_5E7
+VALIDATION_EPISODES = 20
+
+
+def unknown_name_error(kind: str, name: str, valid: Iterable[str]) -> ValueError:
+    valid = list(valid)
+    near = difflib.get_close_matches(name, valid, n=1, cutoff=0.4)
+    hint = f"; did you mean {near[0]!r}?" if near else ""
+    return ValueError(f"unknown {kind} {name!r}: valid names are {valid}{hint}")
+
+
+def check_name(kind: str, name: str, valid: Iterable[str]) -> str:
+    valid = list(valid)
+    if name not in valid:
+        raise unknown_name_error(kind, name, valid)
+    return name
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What a run is made of: the platoon and the env options (``config.yml``)."""
+
+    env_id: str = "coalenv/Platoon-v0"
+    platoon: PlatoonConfig = field(default_factory=PlatoonConfig.paper)
+    env: EnvOptions = field(default_factory=EnvOptions)
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], env_id: str | None = None) -> RunConfig:
+        unknown = sorted(set(data) - {"env_id", "platoon", "env"})
+        if unknown:
+            raise ConfigError(f"run config: unknown key(s) {unknown}; valid keys are ['env_id', 'platoon', 'env']")
+        env_opts = dict(data.get("env") or {})
+        from coalenv.config import _check_keys
+
+        _check_keys(EnvOptions, env_opts)
+        eid = env_id or data.get("env_id", "coalenv/Platoon-v0")
+        check_name("env", eid, ENV_IDS)
+        return cls(eid, PlatoonConfig.from_dict(data.get("platoon") or {}), EnvOptions(**env_opts))
+
+    @classmethod
+    def from_file(cls, path: str | Path | None, env_id: str | None = None) -> RunConfig:
+        if path is None:
+            return cls(check_name("env", env_id or "coalenv/Platoon-v0", ENV_IDS))
+        return cls.from_mapping(_read_mapping(path, "run config"), env_id)
+
+    def to_dict(self) -> dict[str, Any]:
+        import dataclasses
+
+        return {"env_id": self.env_id, "platoon": self.platoon.to_dict(), "env": dataclasses.asdict(self.env)}
+
+    def env_kwargs(self, **overrides: Any) -> dict[str, Any]:
+        import dataclasses
+
+        return {"config": self.platoon, **dataclasses.asdict(self.env), **overrides}
+
+    def make_env(self, **overrides: Any) -> gym.Env:
+        """One single-agent env (``coalenv/PlatoonMA-v0`` gives the underlying Platoon env)."""
+        eid = "coalenv/Platoon-v0" if self.env_id == "coalenv/PlatoonMA-v0" else self.env_id
+        return gym.make(eid, **self.env_kwargs(**overrides))
+
+
+class FixedInitialStates(gym.Wrapper):
+    """Every reset starts from the next of a fixed list of ``(x0, xhat0)`` (cycling)."""
+
+    def __init__(self, env: gym.Env, states: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        super().__init__(env)
+        self.states = states
+        self._i = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        x0, xhat0 = self.states[self._i % len(self.states)]
+        self._i += 1
+        return self.env.reset(seed=seed, options={"initial_state": x0, "initial_estimate": xhat0})
+
+
+def initial_states(tag: int, seed: int, n: int, run: RunConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` initial conditions from the env's distribution, drawn from ``SeedSequence([tag, seed])``."""
+    rng = np.random.default_rng([tag, int(seed)])
+    return [sample_initial_state(rng, run.platoon, run.env) for _ in range(n)]
+
+
+def heldout_initial_states(run: RunConfig, episodes: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The held-out test set of `coalenv evaluate`: ``episodes`` draws of the env's initial
+    distribution from ``SeedSequence([HELDOUT_TAG, seed])``, a stream training never uses."""
+    return initial_states(HELDOUT_TAG, seed, episodes, run)
+
+
+def validation_initial_states(run: RunConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The fixed validation set of the training EvalCallback (20 episodes, seed 0)."""
+    return initial_states(VALIDATION_TAG, 0, VALIDATION_EPISODES, run)
+
+
+def check_spaces(model: Any, env: gym.Env | Any, what: str) -> None:
+    """A model must have been made for this env's observation layout and actions."""
+    for name in ("observation_space", "action_space"):
+        ms, es = getattr(model, name), getattr(env, name)
+        if ms != es:
+            raise ValueError(f"{what}: made for another env or observation layout ({name}: model {ms}, env {es})")
+
+
+__all__ = [
+    "ALGOS",
+    "ENV_IDS",
+    "FixedInitialStates",
+    "PlatoonEnv",
+    "RunConfig",
+    "check_name",
+    "heldout_initial_states",
+    "validation_initial_states",
+]

@@ -1,0 +1,200 @@
+"""`coalenv train`: Stable-Baselines3 switchers with checkpoints, resume and a fixed validation set."""
+
+from __future__ import annotations
+
+import inspect
+import re
+import shlex
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from coalenv.config import ConfigError
+
+from .common import ALGOS, HYPERPARAMS_DIR, FixedInitialStates, RunConfig, check_name, validation_initial_states
+
+#: Training seeds stay below this, so that no training env stream is a test stream.
+MAX_TRAIN_SEED = 2**31 - 1
+CHECKPOINT_PREFIX = "model"
+
+
+def algo_class(algo: str):
+    check_name("algorithm", algo, ALGOS)
+    import stable_baselines3 as sb3
+
+    return {"ppo": sb3.PPO, "a2c": sb3.A2C, "dqn": sb3.DQN}[algo]
+
+
+def load_hyperparams(algo: str, env_id: str, path: str | Path | None = None) -> dict[str, Any]:
+    """The hyperparameters of ``algo`` for ``env_id`` from a yaml keyed by env id."""
+    p = Path(path) if path else HYPERPARAMS_DIR / f"{algo}.yml"
+    data = yaml.safe_load(p.read_text()) or {}
+    if env_id not in data:
+        raise ConfigError(f"{p}: no hyperparameters for {env_id!r}; it has {sorted(data)}")
+    hp = dict(data[env_id])
+    cls = algo_class(algo)
+    valid = set(inspect.signature(cls.__init__).parameters) - {"self", "env"} | {"n_envs"}
+    unknown = sorted(set(hp) - valid)
+    if unknown:
+        raise ConfigError(f"{p}: unknown hyperparameter(s) {unknown} for {algo}; valid: {sorted(valid)}")
+    return hp
+
+
+def make_train_env(run: RunConfig, n_envs: int, seed: int):
+    """SB3 VecEnv of ``n_envs`` envs (env i seeded ``seed + i``), with episode monitoring."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    if run.env_id == "coalenv/PlatoonMA-v0":
+        import coalenv
+
+        from .multiagent import ParallelEnvVecEnv
+
+        venv = ParallelEnvVecEnv(lambda: coalenv.parallel_env(**run.env_kwargs()), n_envs)
+        venv.seed(seed)
+        return VecMonitor(venv)
+    return make_vec_env(run.env_id, n_envs=n_envs, seed=seed, env_kwargs=run.env_kwargs())
+
+
+def latest_checkpoint(out: Path) -> Path | None:
+    best, best_steps = None, -1
+    for p in (out / "checkpoints").glob(f"{CHECKPOINT_PREFIX}_*_steps.zip"):
+        m = re.fullmatch(rf"{CHECKPOINT_PREFIX}_(\d+)_steps\.zip", p.name)
+        if m and int(m.group(1)) > best_steps:
+            best, best_steps = p, int(m.group(1))
+    return best
+
+
+def save_checkpoint(model: Any, out: Path) -> Path:
+    path = out / "checkpoints" / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path)
+    if hasattr(model, "replay_buffer") and model.replay_buffer is not None:
+        model.save_replay_buffer(path.with_name(path.stem + "_replay_buffer.pkl"))
+    return path
+
+
+def train(
+    algo: str,
+    env_id: str,
+    timesteps: int,
+    seed: int,
+    out: str | Path,
+    n_envs: int | None = None,
+    config: str | Path | None = None,
+    hyperparams: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    eval_freq: int = 20_000,
+    checkpoint_freq: int = 20_000,
+    argv: list[str] | None = None,
+) -> Path:
+    """Train, checkpoint and save; returns the path of the final model."""
+    cls = algo_class(algo)
+    run = RunConfig.from_file(config, env_id)
+    if run.env_id == "coalenv/PlatoonMA-v0" and algo == "dqn":
+        raise ValueError("algorithm 'dqn' needs a Discrete action space; the multi-agent env is MultiBinary per car")
+    for name, v, low in (("timesteps", timesteps, 1), ("seed", seed, 0)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ValueError(f"{name}: expected an integer >= {low} but found {v!r}")
+    if seed > MAX_TRAIN_SEED:
+        raise ValueError(f"seed: expected at most {MAX_TRAIN_SEED} but found {seed}")
+    hp = load_hyperparams(algo, run.env_id, hyperparams)
+    n_envs = int(n_envs or hp.pop("n_envs", 1))
+    hp.pop("n_envs", None)
+    policy = hp.pop("policy", "MlpPolicy")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    import torch
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
+    from stable_baselines3.common.monitor import Monitor
+
+    torch.set_num_threads(1)
+    venv = make_train_env(run, n_envs, seed)
+    if run.env_id == "coalenv/PlatoonMA-v0":
+        eval_cb = None  # the validation set is scored by `coalenv evaluate`
+    else:
+        eval_env = Monitor(FixedInitialStates(run.make_env(), validation_initial_states(run)))
+        eval_cb = EvalCallback(
+            eval_env,
+            n_eval_episodes=len(eval_env.env.states),
+            eval_freq=max(1, eval_freq // n_envs),
+            best_model_save_path=str(out / "best"),
+            log_path=str(out / "eval"),
+            deterministic=True,
+            verbose=0,
+        )
+    ckpt_cb = CheckpointCallback(
+        save_freq=max(1, checkpoint_freq // n_envs),
+        save_path=str(out / "checkpoints"),
+        name_prefix=CHECKPOINT_PREFIX,
+        save_replay_buffer=algo == "dqn",
+    )
+    callbacks = CallbackList([c for c in (ckpt_cb, eval_cb) if c is not None])
+    start = latest_checkpoint(out) if resume else None
+    if resume and start is None:
+        raise FileNotFoundError(f"--resume: no checkpoint in {out / 'checkpoints'}")
+    if start is not None:
+        model = cls.load(start, env=venv, device="cpu", tensorboard_log=str(out / "tb"))
+        buf = start.with_name(start.stem + "_replay_buffer.pkl")
+        if buf.exists():
+            model.load_replay_buffer(buf)
+        done = model.num_timesteps
+    else:
+        import copy
+
+        # SB3 adds objects (e.g. A2C's optimizer class) to policy_kwargs in place: pass a copy
+        model = cls(
+            policy, venv, seed=seed, device="cpu", tensorboard_log=str(out / "tb"), verbose=0, **copy.deepcopy(hp)
+        )
+        done = 0
+    _write_run_files(out, algo, run, timesteps, seed, n_envs, hp, policy, argv)
+    remaining = max(0, timesteps - done)
+    previous = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    t0 = time.perf_counter()
+    try:
+        if remaining:
+            model.learn(
+                total_timesteps=remaining,
+                callback=callbacks,
+                reset_num_timesteps=start is None,
+                progress_bar=progress,
+                tb_log_name=f"{algo}",
+            )
+    except KeyboardInterrupt:
+        path = save_checkpoint(model, out)
+        print(f"interrupted at {model.num_timesteps} steps; checkpoint {path} (continue with --resume)")
+        raise
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    elapsed = time.perf_counter() - t0
+    final = out / "model.zip"
+    model.save(final)
+    save_checkpoint(model, out)
+    (out / "train_time.txt").write_text(
+        f"{model.num_timesteps} steps; {remaining} this run in {elapsed:.1f} s "
+        f"({remaining / max(elapsed, 1e-9):.0f} env-steps/s)\n"
+    )
+    venv.close()
+    return final
+
+
+def _write_run_files(out: Path, algo, run: RunConfig, timesteps, seed, n_envs, hp, policy, argv) -> None:
+    (out / "config.yml").write_text(yaml.safe_dump(run.to_dict(), sort_keys=False))
+    args = {
+        "algo": algo,
+        "env": run.env_id,
+        "timesteps": timesteps,
+        "seed": seed,
+        "n_envs": n_envs,
+        "policy": policy,
+        "hyperparams": hp,
+    }
+    (out / "args.yml").write_text(yaml.safe_dump(args, sort_keys=False))
+    cmd = argv if argv is not None else sys.argv
+    (out / "command.txt").write_text(shlex.join(cmd) + "\n")
