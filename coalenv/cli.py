@@ -1,7 +1,9 @@
 """coalenv: certified topology-switching coalitional control of a vehicle platoon.
 
 Commands: `reproduce` runs the paper's experiment on the shipped certified
-gain table; `design` designs and certifies the gain table of a config.
+gain table; `design` designs and certifies the gain table of a config;
+`train` and `evaluate` (RL extra) train Stable-Baselines3 switchers and
+score every policy on the same held-out initial conditions.
 """
 
 from __future__ import annotations
@@ -130,7 +132,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(extra=None) -> argparse.ArgumentParser:
+    """The parser of every subcommand; ``extra(sub)`` adds more (the ``agents`` package adds train/evaluate)."""
     parser = argparse.ArgumentParser(
         prog="coalenv", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -158,14 +161,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", help="PlatoonConfig as .json/.yml (N must be 4)")
     r.add_argument("--table", help="use this gain-table .npz instead of the shipped/cached one")
     r.set_defaults(func=cmd_reproduce)
+    if extra is not None:
+        extra(sub)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+def main(argv: list[str] | None = None, extra=None) -> int:
+    parser = build_parser(extra)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
     except (ValueError, TypeError, RuntimeError, OSError, ImportError) as exc:
         print(f"coalenv {args.command}: error: {exc}", file=sys.stderr)
         return 2

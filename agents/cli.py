@@ -1,0 +1,90 @@
+"""The ``coalenv`` console command: the core subcommands plus ``train`` and ``evaluate``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from coalenv import cli as core_cli
+
+from .common import ALGOS, ENV_IDS
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .common import check_name
+    from .train import train
+
+    check_name("algorithm", args.algo, ALGOS)
+    check_name("env", args.env, ENV_IDS)
+    path = train(
+        args.algo,
+        args.env,
+        args.timesteps,
+        args.seed,
+        args.out,
+        n_envs=args.n_envs,
+        config=args.config,
+        hyperparams=args.hyperparams,
+        resume=args.resume,
+        progress=not args.no_progress,
+        eval_freq=args.eval_freq,
+        checkpoint_freq=args.checkpoint_freq,
+        argv=["coalenv", *sys.argv[1:]] if argv_is_cli() else None,
+    )
+    print(f"wrote {path}")
+    return 0
+
+
+def argv_is_cli() -> bool:
+    return bool(sys.argv) and sys.argv[0].endswith("coalenv")
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .common import RunConfig
+    from .evaluate import evaluate, markdown_table, write_outputs
+
+    run = RunConfig.from_file(args.config)
+    names = [n.strip() for n in args.policies.split(",") if n.strip()]
+    doc = evaluate(names, run, episodes=args.episodes, seed=args.seed)
+    print(markdown_table(doc))
+    for p in write_outputs(doc, args.json, args.plots):
+        print(f"wrote {p}")
+    return 0
+
+
+def add_agent_commands(sub: argparse._SubParsersAction) -> None:
+    t = sub.add_parser("train", help="train a Stable-Baselines3 switcher (RL extra)")
+    t.add_argument("--algo", required=True, help=f"one of {', '.join(ALGOS)}")
+    t.add_argument("--env", default="coalenv/Platoon-v0", help=f"one of {', '.join(ENV_IDS)}")
+    t.add_argument("--config", help="run config .yml/.json: {platoon: PlatoonConfig fields, env: EnvOptions fields}")
+    t.add_argument("--timesteps", type=int, required=True, help="total env steps (decisions)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--n-envs", type=int, help="parallel envs (default: from the hyperparameters)")
+    t.add_argument("--hyperparams", help="yaml keyed by env id (default agents/hyperparams/ALGO.yml)")
+    t.add_argument("--out", required=True, help="run folder: model, checkpoints, logs, config.yml, args.yml")
+    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    t.add_argument("--eval-freq", type=int, default=20_000, help="env steps between validation runs")
+    t.add_argument("--checkpoint-freq", type=int, default=20_000, help="env steps between checkpoints")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("evaluate", help="score policies on the same held-out initial conditions")
+    e.add_argument(
+        "--policies",
+        default="lmi,centralized,decentralized,random,oracle",
+        help="comma-separated: lmi, centralized, decentralized, random, oracle, or paths to trained models",
+    )
+    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--seed", type=int, default=0, help="selects the held-out set (never used in training)")
+    e.add_argument("--config", help="run config .yml/.json (platoon and env options)")
+    e.add_argument("--json", help="write JSON here, and the CSV and markdown table beside it")
+    e.add_argument("--plots", help="write the plots to this folder")
+    e.set_defaults(func=cmd_evaluate)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return core_cli.main(argv, extra=add_agent_commands)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,275 @@
+"""`coalenv evaluate`: every policy on the same held-out initial conditions, with paired statistics.
+
+Held-out initial conditions come from `agents.common.heldout_initial_states`
+(a random stream that training never uses). Every policy, classical or
+learned, runs on the very same list; per policy the evaluator reports mean,
+std and a 95 % t-interval of the total cost and its parts, the paired
+difference against the LMI switcher with its interval, and the regret
+against the lookahead oracle.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .common import RunConfig, check_spaces, heldout_initial_states, unknown_name_error
+
+BUILTIN = ("lmi", "centralized", "decentralized", "random", "oracle")
+METRICS = ("total", "J_x", "J_e", "comm", "links_mean", "switches")
+
+
+@dataclass
+class PolicyRunner:
+    """A named policy and the env it runs in (single-agent or PettingZoo)."""
+
+    name: str
+    policy: Any
+    env: Any
+    multi_agent: bool = False
+
+    def episode(self, x0: np.ndarray, xhat0: np.ndarray) -> dict[str, Any]:
+        opts = {"initial_state": x0, "initial_estimate": xhat0}
+        if self.multi_agent:
+            return self._episode_ma(opts)
+        env = self.env
+        obs, info = env.reset(options=opts)
+        prev = info["topology"]
+        out = {"total": 0.0, "J_x": 0.0, "J_e": 0.0, "comm": 0.0}
+        tops = []
+        switches = 0
+        done = False
+        while not done:
+            action, _ = self.policy.predict(obs, deterministic=True)
+            obs, _, te, tr, info = env.step(action)
+            for k in out:
+                out[k] += info["cost"][k]
+            top = int(info["topology"])
+            switches += top != prev
+            prev = top
+            tops.append(top)
+            done = te or tr
+        return out | {
+            "links_mean": float(np.mean([bin(m).count("1") for m in tops])),
+            "switches": switches,
+            "topologies": tops,
+        }
+
+    def _episode_ma(self, opts: dict) -> dict[str, Any]:
+        env = self.env
+        obs, infos = env.reset(options=opts)
+        prev = next(iter(infos.values()))["topology"]
+        out = {"total": 0.0, "J_x": 0.0, "J_e": 0.0, "comm": 0.0}
+        tops, switches = [], 0
+        while env.agents:
+            batch = np.stack([obs[a] for a in env.possible_agents])
+            acts, _ = self.policy.predict(batch, deterministic=True)
+            obs, _, _, _, infos = env.step(dict(zip(env.possible_agents, acts)))
+            info = next(iter(infos.values()))
+            for k in out:
+                out[k] += info["cost"][k]
+            top = int(info["topology"])
+            switches += top != prev
+            prev = top
+            tops.append(top)
+        return out | {
+            "links_mean": float(np.mean([bin(m).count("1") for m in tops])),
+            "switches": switches,
+            "topologies": tops,
+        }
+
+
+def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner:
+    """A built-in policy by name, or a trained model by its path (file or run folder)."""
+    from baselines import FixedTopology, LMISwitcher, LookaheadOracle, RandomTopology
+
+    if name in BUILTIN:
+        env = run.make_env(observe="true") if name == "oracle" else run.make_env()
+        policy = {
+            "lmi": lambda: LMISwitcher.from_env(env),
+            "centralized": lambda: FixedTopology.from_env(env, "centralized"),
+            "decentralized": lambda: FixedTopology.from_env(env, "decentralized"),
+            "random": lambda: RandomTopology.from_env(env, seed=seed),
+            "oracle": lambda: LookaheadOracle.from_env(env),
+        }[name]()
+        return PolicyRunner(name, policy, env)
+    path = Path(name)
+    if not path.exists():
+        raise unknown_name_error("policy", name, [*BUILTIN, "PATH_TO_MODEL"])
+    return load_model_runner(path, run)
+
+
+def load_model_runner(path: Path, run: RunConfig) -> PolicyRunner:
+    """Load a model saved by `coalenv train` and build the env it needs on ``run``'s platoon."""
+    import yaml
+
+    from .train import algo_class
+
+    folder = path if path.is_dir() else path.parent
+    model_path = folder / "model.zip" if path.is_dir() else path
+    args_path = folder / "args.yml"
+    if not args_path.exists():
+        raise FileNotFoundError(f"{folder}: no args.yml beside the model (was it saved by `coalenv train`?)")
+    args = yaml.safe_load(args_path.read_text())
+    model = algo_class(args["algo"]).load(model_path, device="cpu")
+    env_id = args["env"]
+    label = f"{args['algo']}:{folder.name}"
+    if env_id == "coalenv/PlatoonMA-v0":
+        import coalenv
+
+        env = coalenv.parallel_env(**run.env_kwargs())
+        check_spaces(model, _AgentSpaces(env), str(model_path))
+        return PolicyRunner(label, model, env, multi_agent=True)
+    shielded = env_id == "coalenv/PlatoonShielded-v0"
+    model_run = RunConfig("coalenv/PlatoonShielded-v0" if shielded else "coalenv/Platoon-v0", run.platoon, run.env)
+    env = model_run.make_env()
+    check_spaces(model, env, str(model_path))
+    return PolicyRunner(label, model, env)
+
+
+class _AgentSpaces:
+    def __init__(self, penv: Any) -> None:
+        a = penv.possible_agents[0]
+        self.observation_space = penv.observation_space(a)
+        self.action_space = penv.action_space(a)
+
+
+def summarize(values: list[float]) -> dict[str, Any]:
+    """Mean, std (ddof 1) and the 95 % t-interval of the mean."""
+    from scipy import stats
+
+    x = np.asarray(values, dtype=float)
+    n = x.size
+    mean = float(x.mean())
+    std = float(x.std(ddof=1)) if n > 1 else 0.0
+    half = float(stats.t.ppf(0.975, n - 1) * std / math.sqrt(n)) if n > 1 else float("nan")
+    return {"mean": mean, "std": std, "ci95": [mean - half, mean + half]}
+
+
+def evaluate(
+    names: list[str],
+    run: RunConfig,
+    episodes: int = 100,
+    seed: int = 0,
+    states: list[tuple[np.ndarray, np.ndarray]] | None = None,
+) -> dict[str, Any]:
+    """Run every policy on the same initial conditions; return the JSON document."""
+    if not names:
+        raise ValueError("policies: expected at least one policy name")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes: expected an integer >= 1 but found {episodes!r}")
+    states = states if states is not None else heldout_initial_states(run, episodes, seed)
+    runners = [make_runner(n, run, seed) for n in names]
+    results: dict[str, Any] = {}
+    for r in runners:
+        eps = [r.episode(x0, xh0) for x0, xh0 in states]
+        entry = {m: summarize([e[m] for e in eps]) for m in METRICS}
+        entry["per_episode"] = eps
+        results[r.name] = entry
+    for name, ref_key in (("lmi", "vs_lmi"), ("oracle", "regret_vs_oracle")):
+        if name in results:
+            ref = [e["total"] for e in results[name]["per_episode"]]
+            for entry in results.values():
+                d = [e["total"] - b for e, b in zip(entry["per_episode"], ref)]
+                s = summarize(d)
+                s["relative"] = s["mean"] / float(np.mean(ref))
+                entry[ref_key] = s
+    return {
+        "episodes": len(states),
+        "seed": seed,
+        "initial_states": "agents.common.heldout_initial_states" if len(states) == episodes else "given",
+        "policies": results,
+    }
+
+
+def markdown_table(doc: dict[str, Any]) -> str:
+    pol = doc["policies"]
+    head = ["policy", "total cost (mean ± std)", "95 % CI", "J_x", "J_e", "comm", "links on", "switches"]
+    head += ["vs LMI (paired, 95 % CI of the difference)", "regret vs oracle"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, e in pol.items():
+        t = e["total"]
+        vs = e.get("vs_lmi")
+        rg = e.get("regret_vs_oracle")
+        vs_s = (
+            f"{100 * vs['relative']:+.2f} % [{vs['ci95'][0]:+.1f}, {vs['ci95'][1]:+.1f}]"
+            if vs and name != "lmi"
+            else "-"
+        )
+        rg_s = f"{rg['mean']:.1f} ({100 * rg['relative']:+.2f} %)" if rg else "-"
+        lines.append(
+            f"| {name} | {t['mean']:.1f} ± {t['std']:.1f} | [{t['ci95'][0]:.1f}, {t['ci95'][1]:.1f}] "
+            f"| {e['J_x']['mean']:.1f} | {e['J_e']['mean']:.2f} | {e['comm']['mean']:.1f} "
+            f"| {e['links_mean']['mean']:.2f} | {e['switches']['mean']:.2f} | {vs_s} | {rg_s} |"
+        )
+    return "\n".join(lines)
+
+
+def write_outputs(doc: dict[str, Any], json_path: str | Path | None, plots: str | Path | None) -> list[Path]:
+    written = []
+    if json_path:
+        p = Path(json_path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(doc, indent=1) + "\n")
+        md = p.with_suffix(".md")
+        md.write_text(markdown_table(doc) + "\n")
+        csv_path = p.with_suffix(".csv")
+        with open(csv_path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["policy", "episode", *METRICS, "topologies"])
+            for name, e in doc["policies"].items():
+                for i, ep in enumerate(e["per_episode"]):
+                    w.writerow([name, i, *[ep[m] for m in METRICS], " ".join(map(str, ep["topologies"]))])
+        written += [p, md, csv_path]
+    if plots:
+        written += plot_evaluation(doc, plots)
+    return written
+
+
+def plot_evaluation(doc: dict[str, Any], outdir: str | Path) -> list[Path]:
+    from coalenv.plotting import _pyplot
+
+    plt = _pyplot()
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    pol = doc["policies"]
+    names = list(pol)
+    paths = []
+    fig, ax = plt.subplots(figsize=(1.4 * len(names) + 2, 3.6))
+    ax.boxplot([[e["total"] for e in pol[n]["per_episode"]] for n in names], tick_labels=names)
+    ax.set_ylabel("total cost per episode")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    paths.append(outdir / "cost_boxplot.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for n in names:
+        eps = pol[n]["per_episode"]
+        ax.scatter([e["comm"] for e in eps], [e["J_x"] + e["J_e"] for e in eps], s=10, label=n, alpha=0.7)
+    ax.set_xlabel("communication cost")
+    ax.set_ylabel("control cost J_x + J_e")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    paths.append(outdir / "control_vs_comm.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    fig, axes = plt.subplots(len(names), 1, figsize=(6, 1.3 * len(names) + 0.6), sharex=True, squeeze=False)
+    for ax, n in zip(axes[:, 0], names):
+        tops = np.array([e["topologies"] for e in pol[n]["per_episode"]][:40])
+        ax.imshow(tops, aspect="auto", interpolation="nearest", cmap="viridis", vmin=0, vmax=tops.max(initial=1))
+        ax.set_ylabel(n, fontsize=7)
+        ax.set_yticks([])
+    axes[-1, 0].set_xlabel("decision (1 per period); colour = link bitmask; rows = episodes")
+    fig.tight_layout()
+    paths.append(outdir / "topology_timelines.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
