@@ -1,0 +1,119 @@
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("stable_baselines3")
+
+from agents.cli import main  # noqa: E402
+from agents.common import RunConfig, heldout_initial_states, validation_initial_states  # noqa: E402
+from agents.evaluate import evaluate, summarize  # noqa: E402
+from agents.train import latest_checkpoint, load_hyperparams, train  # noqa: E402
+
+
+@pytest.mark.parametrize(
+    "algo,env_id",
+    [
+        ("ppo", "coalenv/Platoon-v0"),
+        ("a2c", "coalenv/Platoon-v0"),
+        ("dqn", "coalenv/Platoon-v0"),
+        ("ppo", "coalenv/PlatoonShielded-v0"),
+        ("ppo", "coalenv/PlatoonMA-v0"),
+    ],
+)
+def test_smoke_training_writes_the_run_folder(tmp_path, algo, env_id):
+    out = tmp_path / "run"
+    path = train(algo, env_id, 512, 1, out, n_envs=2, progress=False, eval_freq=256, checkpoint_freq=256)
+    assert path == out / "model.zip" and path.exists()
+    for name in ("config.yml", "args.yml", "command.txt"):
+        assert (out / name).exists()
+    args = yaml.safe_load((out / "args.yml").read_text())
+    assert args["algo"] == algo and args["env"] == env_id and args["seed"] == 1
+    assert RunConfig.from_file(out / "config.yml").env_id == env_id
+    assert latest_checkpoint(out) is not None
+    assert any((out / "tb").rglob("events.out.tfevents.*"))
+    doc = evaluate([str(out)], RunConfig(), episodes=2, seed=3)
+    (entry,) = doc["policies"].values()
+    assert np.isfinite(entry["total"]["mean"])
+
+
+def test_resume_continues_the_step_counter(tmp_path):
+    from stable_baselines3 import PPO
+
+    out = tmp_path / "run"
+    train("ppo", "coalenv/Platoon-v0", 1024, 0, out, n_envs=2, progress=False, checkpoint_freq=512)
+    first = PPO.load(out / "model.zip").num_timesteps
+    assert first == 1024
+    train("ppo", "coalenv/Platoon-v0", 2048, 0, out, n_envs=2, progress=False, checkpoint_freq=512, resume=True)
+    again = PPO.load(out / "model.zip")
+    assert again.num_timesteps == 2048  # continued from 1024, not restarted
+    assert "1024 this run" in (out / "train_time.txt").read_text()
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train("ppo", "coalenv/Platoon-v0", 10, 0, tmp_path / "empty", resume=True, progress=False)
+
+
+def test_evaluation_is_deterministic_and_lmi_matches_reproduce(paper_table):
+    from coalenv.experiment import paper_initial_condition, reproduce
+
+    run = RunConfig()
+    a = evaluate(["lmi", "random", "decentralized"], run, episodes=4, seed=5)
+    b = evaluate(["lmi", "random", "decentralized"], run, episodes=4, seed=5)
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+    ref = reproduce(paper_table)["coalitional"]
+    doc = evaluate(["lmi"], run, states=[paper_initial_condition()])
+    ep = doc["policies"]["lmi"]["per_episode"][0]
+    assert ep["topologies"] == ref.topologies
+    assert ep["J_x"] == pytest.approx(ref.J_x, rel=1e-12)
+    assert ep["total"] == pytest.approx(ref.J_x + ref.J_e + ref.comm, rel=1e-12)
+
+
+def test_heldout_and_validation_sets_are_fixed_and_disjoint():
+    run = RunConfig()
+    h1 = heldout_initial_states(run, 5, 0)
+    h2 = heldout_initial_states(run, 5, 0)
+    v = validation_initial_states(run)
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(h1, h2))
+    assert not any(np.array_equal(a[0], b[0]) for a in h1 for b in v)
+    assert not np.array_equal(heldout_initial_states(run, 1, 1)[0][0], h1[0][0])
+
+
+def test_paired_statistics_are_exact():
+    from scipy import stats
+
+    x = [1.0, 2.0, 4.0, 7.0]
+    s = summarize(x)
+    half = stats.t.ppf(0.975, 3) * np.std(x, ddof=1) / 2.0
+    assert s["mean"] == 3.5 and s["ci95"] == pytest.approx([3.5 - half, 3.5 + half])
+    doc = evaluate(["lmi", "centralized"], RunConfig(), episodes=3, seed=0)
+    pol = doc["policies"]
+    d = [c["total"] - b["total"] for c, b in zip(pol["centralized"]["per_episode"], pol["lmi"]["per_episode"])]
+    assert pol["centralized"]["vs_lmi"]["mean"] == pytest.approx(np.mean(d))
+    assert pol["lmi"]["vs_lmi"]["mean"] == 0.0
+
+
+def test_bad_names_suggest_the_nearest(tmp_path, capsys):
+    assert main(["train", "--algo", "ppp", "--timesteps", "10", "--out", str(tmp_path)]) == 2
+    assert "did you mean 'ppo'" in capsys.readouterr().err
+    assert (
+        main(["train", "--algo", "ppo", "--env", "coalenv/Platon-v0", "--timesteps", "10", "--out", str(tmp_path)]) == 2
+    )
+    assert "did you mean 'coalenv/Platoon-v0'" in capsys.readouterr().err
+    assert main(["evaluate", "--policies", "lmii", "--episodes", "1"]) == 2
+    assert "did you mean 'lmi'" in capsys.readouterr().err
+
+
+def test_unknown_hyperparameters_are_listed(tmp_path):
+    hp = tmp_path / "hp.yml"
+    hp.write_text(yaml.safe_dump({"coalenv/Platoon-v0": {"n_steps": 64, "learnin_rate": 1e-3, "foo": 1}}))
+    with pytest.raises(ValueError, match=r"unknown hyperparameter\(s\) \['foo', 'learnin_rate'\]"):
+        load_hyperparams("ppo", "coalenv/Platoon-v0", hp)
+
+
+def test_model_for_another_layout_is_a_clear_error(tmp_path):
+    out = tmp_path / "run"
+    cfg = tmp_path / "priv.yml"
+    cfg.write_text(yaml.safe_dump({"env": {"observe": "true"}}))
+    train("ppo", "coalenv/Platoon-v0", 256, 0, out, n_envs=1, config=cfg, progress=False)
+    with pytest.raises(ValueError, match="made for another env or observation layout"):
+        evaluate([str(out)], RunConfig(), episodes=1)
