@@ -24,7 +24,12 @@ CHECKPOINT_PREFIX = "model"
 
 def algo_class(algo: str):
     check_name("algorithm", algo, ALGOS)
-    import stable_baselines3 as sb3
+    try:
+        import stable_baselines3 as sb3
+    except ImportError:
+        raise ImportError(
+            "training needs the RL extra: pip install torch==2.13.0 && pip install 'coalenv[rl]'"
+        ) from None
 
     return {"ppo": sb3.PPO, "a2c": sb3.A2C, "dqn": sb3.DQN}[algo]
 

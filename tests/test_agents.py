@@ -117,3 +117,29 @@ def test_model_for_another_layout_is_a_clear_error(tmp_path):
     train("ppo", "coalenv/Platoon-v0", 256, 0, out, n_envs=1, config=cfg, progress=False)
     with pytest.raises(ValueError, match="made for another env or observation layout"):
         evaluate([str(out)], RunConfig(), episodes=1)
+
+
+def test_sigint_saves_a_checkpoint(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    code = (
+        "from agents.cli import main; import sys; "
+        f"sys.exit(main(['train', '--algo', 'ppo', '--timesteps', '10000000', '--out', r'{out}', "
+        "'--no-progress', '--n-envs', '2', '--checkpoint-freq', '100000000']))"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "args.yml").exists() and time.time() < deadline:  # training has started
+        time.sleep(0.2)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    stdout, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    ckpt = latest_checkpoint(out)
+    assert ckpt is not None and "interrupted at" in stdout
+    steps = int(ckpt.stem.split("_")[1])
+    assert steps > 0
