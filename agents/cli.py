@@ -15,7 +15,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .train import train
 
     check_name("algorithm", args.algo, ALGOS)
-    check_name("env", args.env, ENV_IDS)
+    if args.env is not None:
+        check_name("env", args.env, ENV_IDS)
     path = train(
         args.algo,
         args.env,
@@ -55,7 +56,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("train", help="train a Stable-Baselines3 switcher (RL extra)")
     t.add_argument("--algo", required=True, help=f"one of {', '.join(ALGOS)}")
-    t.add_argument("--env", default="coalenv/Platoon-v0", help=f"one of {', '.join(ENV_IDS)}")
+    t.add_argument("--env", help=f"one of {', '.join(ENV_IDS)} (default: the config's env_id, else Platoon-v0)")
     t.add_argument("--config", help="run config .yml/.json: {platoon: PlatoonConfig fields, env: EnvOptions fields}")
     t.add_argument("--timesteps", type=int, required=True, help="total env steps (decisions)")
     t.add_argument("--seed", type=int, default=0)

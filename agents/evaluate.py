@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import RunConfig, check_spaces, heldout_initial_states, unknown_name_error
+from .common import HELDOUT_TAG, RunConfig, check_spaces, heldout_initial_states, unknown_name_error
 
 BUILTIN = ("lmi", "centralized", "decentralized", "random", "oracle")
 METRICS = ("total", "J_x", "J_e", "comm", "links_mean", "switches")
@@ -34,12 +34,13 @@ class PolicyRunner:
     env: Any
     multi_agent: bool = False
 
-    def episode(self, x0: np.ndarray, xhat0: np.ndarray) -> dict[str, Any]:
+    def episode(self, x0: np.ndarray, xhat0: np.ndarray, seed: int) -> dict[str, Any]:
+        """One episode from ``(x0, xhat0)``; ``seed`` fixes its disturbances (the same for every policy)."""
         opts = {"initial_state": x0, "initial_estimate": xhat0}
         if self.multi_agent:
-            return self._episode_ma(opts)
+            return self._episode_ma(opts, seed)
         env = self.env
-        obs, info = env.reset(options=opts)
+        obs, info = env.reset(seed=seed, options=opts)
         prev = info["topology"]
         out = {"total": 0.0, "J_x": 0.0, "J_e": 0.0, "comm": 0.0}
         tops = []
@@ -61,9 +62,9 @@ class PolicyRunner:
             "topologies": tops,
         }
 
-    def _episode_ma(self, opts: dict) -> dict[str, Any]:
+    def _episode_ma(self, opts: dict, seed: int) -> dict[str, Any]:
         env = self.env
-        obs, infos = env.reset(options=opts)
+        obs, infos = env.reset(seed=seed, options=opts)
         prev = next(iter(infos.values()))["topology"]
         out = {"total": 0.0, "J_x": 0.0, "J_e": 0.0, "comm": 0.0}
         tops, switches = [], 0
@@ -148,7 +149,9 @@ def summarize(values: list[float]) -> dict[str, Any]:
     n = x.size
     mean = float(x.mean())
     std = float(x.std(ddof=1)) if n > 1 else 0.0
-    half = float(stats.t.ppf(0.975, n - 1) * std / math.sqrt(n)) if n > 1 else float("nan")
+    if n < 2:  # no interval from one sample (and NaN is not JSON)
+        return {"mean": mean, "std": std, "ci95": None}
+    half = float(stats.t.ppf(0.975, n - 1) * std / math.sqrt(n))
     return {"mean": mean, "std": std, "ci95": [mean - half, mean + half]}
 
 
@@ -164,11 +167,14 @@ def evaluate(
         raise ValueError("policies: expected at least one policy name")
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes: expected an integer >= 1 but found {episodes!r}")
-    states = states if states is not None else heldout_initial_states(run, episodes, seed)
+    given = states is not None
+    states = states if given else heldout_initial_states(run, episodes, seed)
+    # one disturbance seed per episode, shared by every policy (paired comparison)
+    ep_seeds = [int(s) for s in np.random.SeedSequence([HELDOUT_TAG, seed, 1]).generate_state(len(states))]
     runners = [make_runner(n, run, seed) for n in names]
     results: dict[str, Any] = {}
     for r in runners:
-        eps = [r.episode(x0, xh0) for x0, xh0 in states]
+        eps = [r.episode(x0, xh0, s) for (x0, xh0), s in zip(states, ep_seeds)]
         entry = {m: summarize([e[m] for e in eps]) for m in METRICS}
         entry["per_episode"] = eps
         results[r.name] = entry
@@ -183,7 +189,7 @@ def evaluate(
     return {
         "episodes": len(states),
         "seed": seed,
-        "initial_states": "agents.common.heldout_initial_states" if len(states) == episodes else "given",
+        "initial_states": "given" if given else "agents.common.heldout_initial_states",
         "policies": results,
     }
 
@@ -203,8 +209,9 @@ def markdown_table(doc: dict[str, Any]) -> str:
             else "-"
         )
         rg_s = f"{rg['mean']:.1f} ({100 * rg['relative']:+.2f} %)" if rg else "-"
+        ci_s = f"[{t['ci95'][0]:.1f}, {t['ci95'][1]:.1f}]" if t["ci95"] else "-"
         lines.append(
-            f"| {name} | {t['mean']:.1f} ± {t['std']:.1f} | [{t['ci95'][0]:.1f}, {t['ci95'][1]:.1f}] "
+            f"| {name} | {t['mean']:.1f} ± {t['std']:.1f} | {ci_s} "
             f"| {e['J_x']['mean']:.1f} | {e['J_e']['mean']:.2f} | {e['comm']['mean']:.1f} "
             f"| {e['links_mean']['mean']:.2f} | {e['switches']['mean']:.2f} | {vs_s} | {rg_s} |"
         )

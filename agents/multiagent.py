@@ -38,10 +38,11 @@ class ParallelEnvVecEnv(VecEnv):
 
     # ----------------------------------------------------------- VecEnv API
     def reset(self) -> np.ndarray:
-        seeds = getattr(self, "_seeds", None) or self._seeds_to_use
+        # our own seed() fills _seeds_to_use; SB3 >= 2 keeps a list of Nones in _seeds otherwise
+        seeds = self._seeds_to_use if any(x is not None for x in self._seeds_to_use) else None
         out = []
         for j, env in enumerate(self.envs):
-            s = seeds[j] if seeds and j < len(seeds) else None
+            s = seeds[j] if seeds else None
             obs, _ = env.reset(seed=s)
             out.append(self._stack(obs))
         self._seeds_to_use = [None] * len(self.envs)

@@ -85,7 +85,7 @@ def save_checkpoint(model: Any, out: Path) -> Path:
 
 def train(
     algo: str,
-    env_id: str,
+    env_id: str | None,
     timesteps: int,
     seed: int,
     out: str | Path,
@@ -111,56 +111,58 @@ def train(
     hp = load_hyperparams(algo, run.env_id, hyperparams)
     n_envs = int(n_envs or hp.pop("n_envs", 1))
     hp.pop("n_envs", None)
+    for name, v in (("n_envs", n_envs), ("eval_freq", eval_freq), ("checkpoint_freq", checkpoint_freq)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name}: expected an integer >= 1 but found {v!r}")
     policy = hp.pop("policy", "MlpPolicy")
     out = Path(out)
+    start = latest_checkpoint(out) if resume else None
+    if resume:
+        if start is None:
+            raise FileNotFoundError(f"--resume: no checkpoint in {out / 'checkpoints'}")
+        _check_resume_matches(out, algo, run, seed, n_envs, hp, policy)
     out.mkdir(parents=True, exist_ok=True)
     import torch
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
-    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     torch.set_num_threads(1)
-    venv = make_train_env(run, n_envs, seed)
-    if run.env_id == "coalenv/PlatoonMA-v0":
-        eval_cb = None  # the validation set is scored by `coalenv evaluate`
-    else:
-        eval_env = Monitor(FixedInitialStates(run.make_env(), validation_initial_states(run)))
-        eval_cb = EvalCallback(
-            eval_env,
-            n_eval_episodes=len(eval_env.env.states),
-            eval_freq=max(1, eval_freq // n_envs),
-            best_model_save_path=str(out / "best"),
-            log_path=str(out / "eval"),
-            deterministic=True,
-            verbose=0,
-        )
-    ckpt_cb = CheckpointCallback(
-        save_freq=max(1, checkpoint_freq // n_envs),
-        save_path=str(out / "checkpoints"),
-        name_prefix=CHECKPOINT_PREFIX,
-        save_replay_buffer=algo == "dqn",
-    )
-    callbacks = CallbackList([c for c in (ckpt_cb, eval_cb) if c is not None])
-    start = latest_checkpoint(out) if resume else None
-    if resume and start is None:
-        raise FileNotFoundError(f"--resume: no checkpoint in {out / 'checkpoints'}")
+    venv = None
     if start is not None:
+        import zipfile
+
+        with zipfile.ZipFile(start) as z:  # steps done, to derive a fresh env seed for the rest
+            done_steps = int(re.search(rb'"num_timesteps": (\d+)', z.read("data")).group(1))
+        venv = make_train_env(run, n_envs, (seed + done_steps) % (MAX_TRAIN_SEED + 1))
         model = cls.load(start, env=venv, device="cpu", tensorboard_log=str(out / "tb"))
-        buf = start.with_name(start.stem + "_replay_buffer.pkl")
-        if buf.exists():
-            model.load_replay_buffer(buf)
+        for buf in (start.with_name(start.stem + "_replay_buffer.pkl"), _sb3_buffer_name(start)):
+            if buf.exists():
+                model.load_replay_buffer(buf)
+                break
         done = model.num_timesteps
     else:
         import copy
 
+        venv = make_train_env(run, n_envs, seed)
         # SB3 adds objects (e.g. A2C's optimizer class) to policy_kwargs in place: pass a copy
         model = cls(
             policy, venv, seed=seed, device="cpu", tensorboard_log=str(out / "tb"), verbose=0, **copy.deepcopy(hp)
         )
         done = 0
-    _write_run_files(out, algo, run, timesteps, seed, n_envs, hp, policy, argv)
+        _write_run_files(out, algo, run, timesteps, seed, n_envs, hp, policy)
+    _append_command(out, argv)
+    slots = venv.num_envs  # the multi-agent adapter has one slot per car and copy
+    eval_cb = _eval_callback(run, out, eval_freq, slots, resume=start is not None)
+    ckpt_cb = CheckpointCallback(
+        save_freq=max(1, checkpoint_freq // slots),
+        save_path=str(out / "checkpoints"),
+        name_prefix=CHECKPOINT_PREFIX,
+        save_replay_buffer=algo == "dqn",
+    )
+    stop = _InterruptCallback()
+    callbacks = CallbackList([c for c in (ckpt_cb, eval_cb, stop) if c is not None])
     remaining = max(0, timesteps - done)
     previous = signal.getsignal(signal.SIGINT)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGINT, stop.request)
     t0 = time.perf_counter()
     try:
         if remaining:
@@ -171,12 +173,16 @@ def train(
                 progress_bar=progress,
                 tb_log_name=f"{algo}",
             )
-    except KeyboardInterrupt:
-        path = save_checkpoint(model, out)
-        print(f"interrupted at {model.num_timesteps} steps; checkpoint {path} (continue with --resume)")
-        raise
     finally:
         signal.signal(signal.SIGINT, previous)
+    if stop.requested:
+        if algo in ("ppo", "a2c"):
+            # the unfinished rollout was never trained on: count only the steps that were
+            model.num_timesteps = stop.rollout_start
+        path = save_checkpoint(model, out)
+        print(f"interrupted at {model.num_timesteps} trained steps; checkpoint {path} (continue with --resume)")
+        venv.close()
+        raise KeyboardInterrupt
     elapsed = time.perf_counter() - t0
     final = out / "model.zip"
     model.save(final)
@@ -189,7 +195,84 @@ def train(
     return final
 
 
-def _write_run_files(out: Path, algo, run: RunConfig, timesteps, seed, n_envs, hp, policy, argv) -> None:
+def _sb3_buffer_name(ckpt: Path) -> Path:
+    """SB3's CheckpointCallback name of the replay buffer saved with ``ckpt``."""
+    steps = re.search(r"_(\d+)_steps", ckpt.name).group(1)
+    return ckpt.with_name(f"{CHECKPOINT_PREFIX}_replay_buffer_{steps}_steps.pkl")
+
+
+def _eval_callback(run: RunConfig, out: Path, eval_freq: int, slots: int, resume: bool):
+    """EvalCallback on the fixed validation set; on resume it keeps the earlier history."""
+    if run.env_id == "coalenv/PlatoonMA-v0":
+        return None  # the validation set is scored by `coalenv evaluate`
+    import numpy as np
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.monitor import Monitor
+
+    eval_env = Monitor(FixedInitialStates(run.make_env(), validation_initial_states(run)))
+    cb = EvalCallback(
+        eval_env,
+        n_eval_episodes=len(eval_env.env.states),
+        eval_freq=max(1, eval_freq // slots),
+        best_model_save_path=str(out / "best"),
+        log_path=str(out / "eval"),
+        deterministic=True,
+        verbose=0,
+    )
+    hist = out / "eval" / "evaluations.npz"
+    if resume and hist.exists():
+        with np.load(hist) as z:
+            cb.evaluations_timesteps = list(z["timesteps"])
+            cb.evaluations_results = [list(r) for r in z["results"]]
+            cb.evaluations_length = [list(r) for r in z["ep_lengths"]]
+        if cb.evaluations_results:
+            cb.best_mean_reward = float(max(np.mean(r) for r in cb.evaluations_results))
+    return cb
+
+
+class _InterruptCallback:
+    """Stops learning at the next env step after SIGINT; remembers where the rollout began."""
+
+    def __new__(cls):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        class Stop(BaseCallback):
+            def __init__(self) -> None:
+                super().__init__()
+                self.requested = False
+                self.rollout_start = 0
+
+            def request(self, signum, frame) -> None:  # the SIGINT handler
+                self.requested = True
+
+            def _on_rollout_start(self) -> None:
+                self.rollout_start = self.model.num_timesteps
+
+            def _on_step(self) -> bool:
+                return not self.requested
+
+        return Stop()
+
+
+def _check_resume_matches(out: Path, algo: str, run: RunConfig, seed: int, n_envs: int, hp, policy) -> None:
+    """--resume must continue the same run: algorithm, env, config, seed, envs and hyperparameters."""
+    saved_args = yaml.safe_load((out / "args.yml").read_text())
+    saved_cfg = yaml.safe_load((out / "config.yml").read_text())
+    now = {"algo": algo, "env": run.env_id, "seed": seed, "n_envs": n_envs, "policy": policy, "hyperparams": hp}
+    diff = [k for k, v in now.items() if saved_args.get(k) != v]
+    if saved_cfg != yaml.safe_load(yaml.safe_dump(run.to_dict(), sort_keys=False)):
+        diff.append("config")
+    if diff:
+        raise ValueError(f"--resume: {out} was trained with other {diff}; resume with the same arguments")
+
+
+def _append_command(out: Path, argv: list[str] | None) -> None:
+    cmd = argv if argv is not None else sys.argv
+    with open(out / "command.txt", "a") as fh:
+        fh.write(shlex.join(cmd) + "\n")
+
+
+def _write_run_files(out: Path, algo, run: RunConfig, timesteps, seed, n_envs, hp, policy) -> None:
     (out / "config.yml").write_text(yaml.safe_dump(run.to_dict(), sort_keys=False))
     args = {
         "algo": algo,
@@ -201,5 +284,3 @@ def _write_run_files(out: Path, algo, run: RunConfig, timesteps, seed, n_envs, h
         "hyperparams": hp,
     }
     (out / "args.yml").write_text(yaml.safe_dump(args, sort_keys=False))
-    cmd = argv if argv is not None else sys.argv
-    (out / "command.txt").write_text(shlex.join(cmd) + "\n")

@@ -64,7 +64,7 @@ class LookaheadOracle(_Policy):
         if periods_left == 0:
             return int(f["topology"][i])
         d = min(self.depth, periods_left)
-        best, best_cost = None, np.inf
+        best, best_cost = int(f["topology"][i]), np.inf  # if every plan diverges, stay
         for plan in itertools.product(self.masks, repeat=d):
             cost = self._plan_cost(xi, rho, plan, periods_left)
             if cost < best_cost:

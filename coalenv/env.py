@@ -74,11 +74,11 @@ class EnvOptions:
         choice("integrator", ("auto", "steps"))
         for name in ("horizon_s", "reward_scale", "leader_period_s", "diverge_bound", "diverge_penalty"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name}: expected a finite value > 0 but found {v!r}")
         for name in ("init_scale", "accel_error", "leader_amplitude", "process_noise", "measurement_noise"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name}: expected a finite value >= 0 but found {v!r}")
 
     @property
@@ -87,6 +87,8 @@ class EnvOptions:
 
 
 def make_options(options: EnvOptions | dict | None, kwargs: dict) -> EnvOptions:
+    if not isinstance(options, EnvOptions):
+        _check_keys(EnvOptions, options or {})
     base = options if isinstance(options, EnvOptions) else EnvOptions(**(options or {}))
     if kwargs:
         _check_keys(EnvOptions, kwargs)
@@ -287,7 +289,10 @@ class PlatoonEnv(gym.Env):
         else:
             self.action_space = spaces.MultiBinary(cfg.n_links)
         self._pbold = observer_matrix(cfg)
-        self.observation_space = observation_box(self.observation_layout, self._pbold, self.options)
+        last_k = self.n_decisions * cfg.period_steps
+        self.observation_space = observation_box(
+            self.observation_layout, self._pbold, self.options, last_k / self.horizon_steps
+        )
         self._weights = 1 << np.arange(cfg.n_links)
         self._build_fast_paths()
         self._bound2 = self.options.diverge_bound**2
@@ -316,7 +321,11 @@ class PlatoonEnv(gym.Env):
                 raise ValueError(f"action: expected an element of {self.action_space} but found {action!r}")
         else:
             arr = np.asarray(action)
-            if arr.shape != (self.config.n_links,) or not np.all((arr == 0) | (arr == 1)):
+            if (
+                arr.shape != (self.config.n_links,)
+                or arr.dtype.kind not in "iub"
+                or not np.all((arr == 0) | (arr == 1))
+            ):
                 raise ValueError(f"action: expected an element of {self.action_space} but found {action!r}")
             a = int(arr.astype(np.int64) @ self._weights)
         if not self._valid[a]:
@@ -472,9 +481,9 @@ class PlatoonEnv(gym.Env):
         total = jx + je + comm
         # ‖ξ‖ beyond the bound, or not finite (NaN fails every comparison)
         diverged = not (norm2 <= self._bound2 and total < math.inf)
-        if diverged:
+        if diverged:  # the penalty replaces the step's cost: J_x carries it, J_e and comm are 0
             total = self.options.diverge_penalty
-            jx, je = total, 0.0
+            jx, je, comm = total, 0.0, 0.0
             xi = np.where(np.isfinite(xi), xi, 0.0)
             obs = None
         self._xi = xi
@@ -532,7 +541,9 @@ class PlatoonEnv(gym.Env):
         close_figure(self)
 
 
-def observation_box(layout: ObservationLayout, pbold: np.ndarray, opts: EnvOptions) -> spaces.Box:
+def observation_box(
+    layout: ObservationLayout, pbold: np.ndarray, opts: EnvOptions, time_high: float = 1.0
+) -> spaces.Box:
     """Finite bounds that hold while ‖[x; u; e]‖ ≤ diverge_bound (every non-diverged step).
 
     |x̂_j| ≤ |x_j| + |e_j| ≤ 2 B, |u_j| ≤ B, and ρ never exceeds
@@ -550,7 +561,8 @@ def observation_box(layout: ObservationLayout, pbold: np.ndarray, opts: EnvOptio
     low[sl["rho"]], high[sl["rho"]] = 0.0, rho_max * RHO_SCALE
     low[sl["log_rho"]], high[sl["log_rho"]] = math.log(1e-12) / 16.0, math.log(rho_max + 1e-12) / 16.0
     low[sl["topology"]], high[sl["topology"]] = 0.0, 1.0
-    low[sl["time"]], high[sl["time"]] = 0.0, 2.0
+    # the episode ends at the first decision at or after the horizon: k / horizon can pass 1
+    low[sl["time"]], high[sl["time"]] = 0.0, max(1.0, time_high)
     if layout.privileged:
         low[sl["x"]], high[sl["x"]] = -b * X_SCALE, b * X_SCALE
     return spaces.Box(low, high, dtype=np.float64)

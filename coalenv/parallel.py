@@ -172,7 +172,7 @@ class PlatoonParallelEnv(ParallelEnv):
         sl = env.observation_layout.slices
         low[4], high[4] = box.low[sl["rho"]][0], box.high[sl["rho"]][0]
         low[5], high[5] = box.low[sl["log_rho"]][0], box.high[sl["log_rho"]][0]
-        high[6] = 2.0
+        high[6] = box.high[sl["time"]][0]
         self._obs_low, self._obs_high = low, high
 
     # ------------------------------------------------------------- helpers
@@ -194,6 +194,9 @@ class PlatoonParallelEnv(ParallelEnv):
             rows = [actions[a] for a in self.possible_agents]
         except KeyError as exc:
             raise ValueError(f"actions: missing an action for {exc.args[0]}") from None
+        if len(actions) != len(rows):
+            extra = sorted(set(actions) - set(self.possible_agents))
+            raise ValueError(f"actions: unknown agent(s) {extra}; agents are {self.possible_agents}")
         d = self.max_degree
         r = []
         ok = True

@@ -34,8 +34,10 @@ from .gains import GainTable
 class PlatoonVectorEnv(VectorEnv):
     """K copies of ``coalenv/Platoon-v0`` advanced together with numpy.
 
-    Takes the arguments of `PlatoonEnv` plus ``num_envs``. Rendering is not
-    supported (render a single env instead).
+    Takes the arguments of `PlatoonEnv` plus ``num_envs``. Rendering and
+    ``info_certificate`` are not supported (use a single env for them); infos
+    carry ``cost`` (arrays of J_x, J_e, comm, total), ``topology``, ``rho`` and
+    ``diverged``, each with its ``_key`` mask.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
@@ -54,6 +56,8 @@ class PlatoonVectorEnv(VectorEnv):
         # one template env holds the model, spaces and precomputed products
         self._tmpl = PlatoonEnv(config=config, options=options, gain_table=gain_table, **kwargs)
         t = self._tmpl
+        if t.options.info_certificate:
+            raise ValueError("info_certificate: not supported by the vector env; use single envs for it")
         self.num_envs = int(num_envs)
         self.config = t.config
         self.options = t.options
@@ -87,7 +91,12 @@ class PlatoonVectorEnv(VectorEnv):
         cfg = self.config
         x0, xhat0 = given if given is not None else sample_initial_state(self._rngs[i], cfg, self.options)
         e0 = xhat0 - x0
-        self._xi[i] = np.concatenate([x0, np.zeros(cfg.n_u), e0])
+        xi = np.concatenate([x0, np.zeros(cfg.n_u), e0])
+        if not float(xi @ xi) <= self.options.diverge_bound**2:
+            raise ValueError(
+                f"reset: env {i}'s initial ‖[x; u; e]‖ exceeds diverge_bound = {self.options.diverge_bound:g}"
+            )
+        self._xi[i] = xi
         self._rho[i] = float(e0 @ self._pbold @ e0)
         self._top[i] = self._tmpl.n_topologies - 1
         self._k[i] = 0
@@ -239,10 +248,11 @@ class PlatoonVectorEnv(VectorEnv):
         total = jx + je + comm
         norm2 = np.einsum("ki,ki->k", new_xi, new_xi)
         diverged = live & ~((norm2 <= opts.diverge_bound**2) & (total < math.inf))
-        if np.any(diverged):
+        if np.any(diverged):  # as in PlatoonEnv: J_x carries the penalty, J_e and comm are 0
             total = np.where(diverged, opts.diverge_penalty, total)
             jx = np.where(diverged, opts.diverge_penalty, jx)
             je = np.where(diverged, 0.0, je)
+            comm = np.where(diverged, 0.0, comm)
             new_xi = np.where(np.isfinite(new_xi), new_xi, 0.0)
         self._xi = new_xi
         truncated = live & (self._k >= self._tmpl.horizon_steps) & ~diverged

@@ -142,4 +142,41 @@ def test_sigint_saves_a_checkpoint(tmp_path):
     ckpt = latest_checkpoint(out)
     assert ckpt is not None and "interrupted at" in stdout
     steps = int(ckpt.stem.split("_")[1])
-    assert steps > 0
+    # only trained steps are counted: a whole number of PPO rollouts (n_steps 256 x 2 envs)
+    assert steps > 0 and steps % 512 == 0
+
+
+def test_multi_agent_adapter_is_seeded():
+    import coalenv
+    from agents.multiagent import ParallelEnvVecEnv
+
+    obs = []
+    for _ in range(2):
+        v = ParallelEnvVecEnv(lambda: coalenv.parallel_env(), 2)
+        v.seed(123)
+        obs.append(v.reset())
+    np.testing.assert_array_equal(obs[0], obs[1])
+    assert obs[0].shape == (8, 33) and not np.array_equal(obs[0][:4], obs[0][4:])
+
+
+def test_disturbed_evaluation_is_repeatable_and_paired():
+    run = RunConfig.from_mapping({"env": {"leader": "random", "process_noise": 0.01}})
+    a = evaluate(["lmi", "centralized"], run, episodes=2, seed=1)
+    b = evaluate(["lmi", "centralized"], run, episodes=2, seed=1)
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+    one = evaluate(["lmi"], RunConfig(), episodes=1)
+    assert one["policies"]["lmi"]["total"]["ci95"] is None
+    json.loads(json.dumps(one, allow_nan=False))
+
+
+def test_resume_with_other_arguments_is_refused(tmp_path):
+    from agents.train import _sb3_buffer_name
+
+    out = tmp_path / "run"
+    train("dqn", "coalenv/Platoon-v0", 600, 0, out, n_envs=2, progress=False, checkpoint_freq=300)
+    sb3_buffers = sorted((out / "checkpoints").glob("model_replay_buffer_*_steps.pkl"))
+    assert sb3_buffers and _sb3_buffer_name(out / "checkpoints" / "model_300_steps.zip") == sb3_buffers[0]
+    with pytest.raises(ValueError, match=r"trained with other \['seed'\]"):
+        train("dqn", "coalenv/Platoon-v0", 1200, 5, out, n_envs=2, progress=False, resume=True)
+    train("dqn", "coalenv/Platoon-v0", 1200, 0, out, n_envs=2, progress=False, resume=True)
+    assert len((out / "command.txt").read_text().splitlines()) == 2

@@ -257,3 +257,10 @@ def test_shield_never_applies_a_topology_that_breaks_the_certificate(seed, actio
         assert applied == (a if not info["shielded"] else current)
         if te or tr:
             break
+
+
+def test_short_horizon_observation_stays_in_the_space():
+    env = gym.make("coalenv/Platoon-v0", horizon_s=0.3)  # one decision of 1 s
+    obs, _ = env.reset(seed=0)
+    obs, _, _, tr, _ = env.step(7)
+    assert tr and env.observation_space.contains(obs)
