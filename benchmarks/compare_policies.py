@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import re
+import shutil
 import statistics
 import sys
 import time
@@ -32,6 +33,17 @@ from agents.evaluate import evaluate, markdown_table  # noqa: E402
 from agents.train import train  # noqa: E402
 
 
+def _done(out: Path, steps: int) -> bool:
+    """A finished run of ``steps`` steps is already in ``out``."""
+    import yaml
+
+    try:
+        args = yaml.safe_load((out / "args.yml").read_text())
+    except OSError:
+        return False
+    return (out / "model.zip").exists() and (out / "train_time.txt").exists() and args.get("timesteps") == steps
+
+
 def run_name(algo: str, env_id: str, seed: int) -> str:
     return f"{algo}__{env_id.split('/')[1]}__{seed}"
 
@@ -41,11 +53,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--timesteps", type=int, default=300_000)
     ap.add_argument("--shielded-timesteps", type=int, default=150_000)
-    ap.add_argument("--ma-timesteps", type=int, default=300_000)
+    ap.add_argument("--ma-timesteps", type=int, default=1_200_000, help="VecEnv slot-steps: one per car")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--algos", default="ppo,a2c,dqn")
     ap.add_argument("--runs", default=str(ROOT / "benchmarks" / "runs"))
     ap.add_argument("--skip-train", action="store_true", help="evaluate the runs already in --runs")
+    ap.add_argument("--retrain", action="store_true", help="retrain runs that already have a model for these steps")
     args = ap.parse_args()
     runs = Path(args.runs)
     plan = [(a, "coalenv/Platoon-v0", args.timesteps) for a in args.algos.split(",") if a]
@@ -58,7 +71,10 @@ def main() -> None:
         for seed in args.seeds:
             name = run_name(algo, env_id, seed)
             out = runs / name
-            if not args.skip_train:
+            if not args.skip_train and not args.retrain and _done(out, steps):
+                print(f"kept {name}: already trained for {steps} steps", flush=True)
+            elif not args.skip_train:
+                shutil.rmtree(out, ignore_errors=True)  # a fresh run, no stale checkpoints
                 t0 = time.perf_counter()
                 train(
                     algo,
