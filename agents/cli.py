@@ -33,6 +33,25 @@ def cmd_train(args: argparse.Namespace) -> int:
         argv=["coalenv", *sys.argv[1:]] if argv_is_cli() else None,
     )
     print(f"wrote {path}")
+    if args.json:
+        import json
+        from pathlib import Path
+
+        import numpy as np
+
+        out = Path(args.out)
+        summary = {"model": str(path), "train": (out / "train_time.txt").read_text().strip()}
+        hist = out / "eval" / "evaluations.npz"
+        if hist.exists():
+            with np.load(hist) as z:
+                summary["validation"] = {
+                    "timesteps": z["timesteps"].tolist(),
+                    "mean_reward": z["results"].mean(axis=1).tolist(),
+                }
+        p = Path(args.json)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(summary, indent=1) + "\n")
+        print(f"wrote {p}")
     return 0
 
 
@@ -67,6 +86,7 @@ def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--eval-freq", type=int, default=20_000, help="env steps between validation runs")
     t.add_argument("--checkpoint-freq", type=int, default=20_000, help="env steps between checkpoints")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--json", help="write a summary (steps, time, validation curve) as JSON")
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("evaluate", help="score policies on the same held-out initial conditions")
