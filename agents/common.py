@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 from coalenv.config import ConfigError, PlatoonConfig, _read_mapping
-from coalenv.env import EnvOptions, PlatoonEnv, sample_initial_state
+from coalenv.env import EnvOptions, sample_initial_state
 
 ALGOS = ("ppo", "a2c", "dqn")
 ENV_IDS = ("coalenv/Platoon-v0", "coalenv/PlatoonShielded-v0", "coalenv/PlatoonMA-v0")
@@ -126,7 +126,6 @@ __all__ = [
     "ALGOS",
     "ENV_IDS",
     "FixedInitialStates",
-    "PlatoonEnv",
     "RunConfig",
     "check_name",
     "heldout_initial_states",

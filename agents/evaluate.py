@@ -37,53 +37,45 @@ class PolicyRunner:
     def episode(self, x0: np.ndarray, xhat0: np.ndarray, seed: int) -> dict[str, Any]:
         """One episode from ``(x0, xhat0)``; ``seed`` fixes its disturbances (the same for every policy)."""
         opts = {"initial_state": x0, "initial_estimate": xhat0}
-        if self.multi_agent:
-            return self._episode_ma(opts, seed)
-        env = self.env
-        obs, info = env.reset(seed=seed, options=opts)
-        prev = info["topology"]
+        steps = self._steps_ma(opts, seed) if self.multi_agent else self._steps(opts, seed)
+        prev = next(steps)  # the topology before the first decision
         out = {"total": 0.0, "J_x": 0.0, "J_e": 0.0, "comm": 0.0}
         tops = []
         switches = 0
-        done = False
-        while not done:
-            action, _ = self.policy.predict(obs, deterministic=True)
-            obs, _, te, tr, info = env.step(action)
+        for info in steps:
             for k in out:
                 out[k] += info["cost"][k]
             top = int(info["topology"])
             switches += top != prev
             prev = top
             tops.append(top)
-            done = te or tr
         return out | {
             "links_mean": float(np.mean([bin(m).count("1") for m in tops])),
             "switches": switches,
             "topologies": tops,
         }
 
-    def _episode_ma(self, opts: dict, seed: int) -> dict[str, Any]:
+    def _steps(self, opts: dict, seed: int):
+        """Yield the initial topology, then every step's info (single-agent env)."""
+        obs, info = self.env.reset(seed=seed, options=opts)
+        yield info["topology"]
+        done = False
+        while not done:
+            action, _ = self.policy.predict(obs, deterministic=True)
+            obs, _, te, tr, info = self.env.step(action)
+            done = te or tr
+            yield info
+
+    def _steps_ma(self, opts: dict, seed: int):
+        """Yield the initial topology, then every step's info (PettingZoo env, shared policy)."""
         env = self.env
         obs, infos = env.reset(seed=seed, options=opts)
-        prev = next(iter(infos.values()))["topology"]
-        out = {"total": 0.0, "J_x": 0.0, "J_e": 0.0, "comm": 0.0}
-        tops, switches = [], 0
+        yield next(iter(infos.values()))["topology"]
         while env.agents:
             batch = np.stack([obs[a] for a in env.possible_agents])
             acts, _ = self.policy.predict(batch, deterministic=True)
             obs, _, _, _, infos = env.step(dict(zip(env.possible_agents, acts)))
-            info = next(iter(infos.values()))
-            for k in out:
-                out[k] += info["cost"][k]
-            top = int(info["topology"])
-            switches += top != prev
-            prev = top
-            tops.append(top)
-        return out | {
-            "links_mean": float(np.mean([bin(m).count("1") for m in tops])),
-            "switches": switches,
-            "topologies": tops,
-        }
+            yield next(iter(infos.values()))
 
 
 def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner:

@@ -3,10 +3,10 @@
 `EnvModel` holds, for every certified topology, the closed-loop matrix 𝔸,
 its period power ``𝔸^T`` (transposed, for row-vector batches), the J_x / J_e
 Gramians, the per-car Gramians for local rewards, the affine ``ρ`` update
-over one period and the link cost.  `EnvModel.advance` moves a batch of
-states one switching period: by the closed-form jump when no disturbance
-is active, else step by step with the leader acceleration, process noise
-and measurement noise drawn by the caller.
+over one period and the link cost.  `EnvModel.jump` moves one state a
+period in closed form; `steps_weighted` (one env) and `steps_batch` (many)
+move it step by step with the leader acceleration, process noise and
+measurement noise drawn by the caller.
 """
 
 from __future__ import annotations
@@ -139,20 +139,6 @@ class EnvModel:
         costs = gx @ xi
         return xi @ self.phi_t[mask], float(costs[0]), float(costs[1])
 
-    def steps(
-        self,
-        xi: np.ndarray,
-        mask: int,
-        a0: np.ndarray,
-        w: np.ndarray | None,
-        v: np.ndarray | None,
-    ) -> tuple[np.ndarray, float, float]:
-        """One period step by step with leader input ``a0 (T,)``, process noise ``w (T, nx)``
-        and measurement noise ``v (T, ny)`` (None = off)."""
-        xi, acc = self.steps_weighted(xi, mask, a0, w, v)
-        nx, nu = self.config.n_x, self.config.n_u
-        return xi, float(acc[: nx + nu].sum()), float(acc[nx + nu :].sum())
-
     def steps_weighted(
         self,
         xi: np.ndarray,
@@ -161,7 +147,12 @@ class EnvModel:
         w: np.ndarray | None,
         v: np.ndarray | None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Like `steps`, returning the stage cost summed per variable of ``ξ`` (shape ``(nξ,)``)."""
+        """One period step by step with leader input ``a0 (T,)``, process noise ``w (T, nx)``
+        and measurement noise ``v (T, ny)`` (None = off).
+
+        Returns the final ``ξ`` and the stage cost summed per variable of ``ξ``
+        (shape ``(nξ,)``: its parts give J_x, J_e and every car's own cost).
+        """
         cfg = self.config
         nx, nu = cfg.n_x, cfg.n_u
         a = self.amat[mask]
@@ -185,25 +176,6 @@ class EnvModel:
         return xi, acc
 
     # ------------------------------------------------------------- batches
-    def jump_batch(self, xis: np.ndarray, masks_: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Closed-form period for a batch ``(K, nξ)``, one matmul per topology group."""
-        out = np.empty_like(xis)
-        jx = np.empty(len(xis))
-        je = np.empty(len(xis))
-        order = np.argsort(masks_, kind="stable")
-        sorted_masks = masks_[order]
-        cuts = np.flatnonzero(np.diff(sorted_masks)) + 1
-        for idx in np.split(order, cuts):
-            if idx.size == 0:
-                continue
-            m = int(masks_[idx[0]])
-            x = xis[idx]
-            out[idx] = x @ self.phi_t[m]
-            g = self.gram[m]
-            jx[idx] = np.einsum("ki,ij,kj->k", x, g[0], x, optimize=False)
-            je[idx] = np.einsum("ki,ij,kj->k", x, g[1], x, optimize=False)
-        return out, jx, je
-
     def steps_batch(
         self,
         xis: np.ndarray,
