@@ -1,0 +1,1 @@
+"""Hyperparameter files of `coalenv train`, one per algorithm, keyed by env id."""
