@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -82,6 +83,10 @@ def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner:
     """A built-in policy by name, or a trained model by its path (file or run folder)."""
     from baselines import FixedTopology, LMISwitcher, LookaheadOracle, RandomTopology
 
+    m = re.fullmatch(r"oracle:(\d+)", name)
+    if m:  # a deeper lookahead: oracle:D tries every sequence of D topologies
+        env = run.make_env(observe="true")
+        return PolicyRunner(name, LookaheadOracle.from_env(env, depth=int(m.group(1))), env)
     if name in BUILTIN:
         env = run.make_env(observe="true") if name == "oracle" else run.make_env()
         policy = {
@@ -94,7 +99,7 @@ def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner:
         return PolicyRunner(name, policy, env)
     path = Path(name)
     if not path.exists():
-        raise unknown_name_error("policy", name, [*BUILTIN, "PATH_TO_MODEL"])
+        raise unknown_name_error("policy", name, [*BUILTIN, "oracle:DEPTH", "PATH_TO_MODEL"])
     return load_model_runner(path, run)
 
 

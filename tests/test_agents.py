@@ -180,3 +180,12 @@ def test_resume_with_other_arguments_is_refused(tmp_path):
         train("dqn", "coalenv/Platoon-v0", 1200, 5, out, n_envs=2, progress=False, resume=True)
     train("dqn", "coalenv/Platoon-v0", 1200, 0, out, n_envs=2, progress=False, resume=True)
     assert len((out / "command.txt").read_text().splitlines()) == 2
+
+
+def test_deeper_oracle_is_no_worse_on_the_paper_run():
+    from coalenv.experiment import paper_initial_condition
+
+    doc = evaluate(["oracle", "oracle:2", "lmi"], RunConfig(), states=[paper_initial_condition()])
+    pol = doc["policies"]
+    assert pol["oracle"]["total"]["mean"] < pol["lmi"]["total"]["mean"]
+    assert pol["oracle:2"]["total"]["mean"] <= pol["oracle"]["total"]["mean"] * (1 + 1e-12)
