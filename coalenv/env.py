@@ -367,11 +367,9 @@ class PlatoonEnv(gym.Env):
         self._nxi = m.n_xi
         self._fast = not (self.options.disturbed or self.options.integrator == "steps")
 
-        self._bits = [row.copy() for row in self.model.bits]
         self._bit_lists = [row.tolist() for row in self.model.bits]
         assert self._i_logrho == self._i_rho + 1 and self._i_time == self._i_rho + 2
         assert sl["topology"].start == self._i_rho + 3 and sl["topology"].stop == lay.size
-        self._sl_top = sl["topology"]
         self._rho_a = m.rho_a.tolist()
         self._rho_b = m.rho_b.tolist()
         self._comm = m.link_cost_period.tolist()
