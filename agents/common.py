@@ -114,12 +114,16 @@ def validation_initial_states(run: RunConfig) -> list[tuple[np.ndarray, np.ndarr
     return initial_states(VALIDATION_TAG, 0, VALIDATION_EPISODES, run)
 
 
-def check_spaces(model: Any, env: gym.Env | Any, what: str) -> None:
+def check_spaces(model: Any, env: gym.Env | Any, what: str, hint: str = "") -> None:
     """A model must have been made for this env's observation layout and actions."""
     for name in ("observation_space", "action_space"):
         ms, es = getattr(model, name), getattr(env, name)
         if ms != es:
-            raise ValueError(f"{what}: made for another env or observation layout ({name}: model {ms}, env {es})")
+            shape = f"shape {ms.shape} against {es.shape}" if ms.shape != es.shape else "same shape, other bounds"
+            raise ValueError(
+                f"{what}: made for another env or observation layout ({name}: model and env differ, {shape})"
+                + (f"; {hint}" if hint else "")
+            )
 
 
 __all__ = [

@@ -99,6 +99,8 @@ def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner:
         return PolicyRunner(name, policy, env)
     path = Path(name)
     if not path.exists():
+        if "/" in name or name.endswith(".zip"):
+            raise FileNotFoundError(f"{name}: no model there")
         raise unknown_name_error("policy", name, [*BUILTIN, "oracle:DEPTH", "PATH_TO_MODEL"])
     return load_model_runner(path, run)
 
@@ -109,25 +111,34 @@ def load_model_runner(path: Path, run: RunConfig) -> PolicyRunner:
 
     from .train import algo_class
 
-    folder = path if path.is_dir() else path.parent
-    model_path = folder / "model.zip" if path.is_dir() else path
+    model_path = path / "model.zip" if path.is_dir() else path
+    # the run folder: the model's own folder, or one up for best/ and checkpoints/
+    folder = next((f for f in (model_path.parent, model_path.parent.parent) if (f / "args.yml").exists()), None)
+    if folder is None:
+        raise FileNotFoundError(
+            f"{model_path}: no args.yml beside it or one folder up (was it saved by `coalenv train`?)"
+        )
     args_path = folder / "args.yml"
-    if not args_path.exists():
-        raise FileNotFoundError(f"{folder}: no args.yml beside the model (was it saved by `coalenv train`?)")
     args = yaml.safe_load(args_path.read_text())
     model = algo_class(args["algo"]).load(model_path, device="cpu")
     env_id = args["env"]
-    label = f"{args['algo']}:{folder.name}"
+    label = f"{args['algo']}:{folder.name}" + ("" if model_path.parent == folder else f"/{model_path.stem}")
+    hint = f"it was trained with {folder / 'config.yml'}: pass it with --config"
+    trained = RunConfig.from_file(folder / "config.yml") if (folder / "config.yml").exists() else None
+    if trained is not None and (trained.platoon, trained.env) != (run.platoon, run.env):
+        import warnings
+
+        warnings.warn(f"{label}: evaluated on another platoon or env options than it was trained on", stacklevel=2)
     if env_id == "coalenv/PlatoonMA-v0":
         import coalenv
 
         env = coalenv.parallel_env(**run.env_kwargs())
-        check_spaces(model, _AgentSpaces(env), str(model_path))
+        check_spaces(model, _AgentSpaces(env), str(model_path), hint)
         return PolicyRunner(label, model, env, multi_agent=True)
     shielded = env_id == "coalenv/PlatoonShielded-v0"
     model_run = RunConfig("coalenv/PlatoonShielded-v0" if shielded else "coalenv/Platoon-v0", run.platoon, run.env)
     env = model_run.make_env()
-    check_spaces(model, env, str(model_path))
+    check_spaces(model, env, str(model_path), hint)
     return PolicyRunner(label, model, env)
 
 
@@ -186,6 +197,7 @@ def evaluate(
     return {
         "episodes": len(states),
         "seed": seed,
+        "config": run.to_dict(),
         "initial_states": "given" if given else "agents.common.heldout_initial_states",
         "policies": results,
     }
@@ -236,6 +248,13 @@ def write_outputs(doc: dict[str, Any], json_path: str | Path | None, plots: str 
     return written
 
 
+def run_platoon(doc: dict[str, Any]):
+    """The platoon config an evaluation document was made on."""
+    from coalenv import PlatoonConfig
+
+    return PlatoonConfig.from_dict(doc["config"]["platoon"])
+
+
 def plot_evaluation(doc: dict[str, Any], outdir: str | Path) -> list[Path]:
     from coalenv.plotting import _pyplot
 
@@ -254,9 +273,18 @@ def plot_evaluation(doc: dict[str, Any], outdir: str | Path) -> list[Path]:
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    for n in names:
+    markers = "o^sDvP*Xh<>"
+    for j, n in enumerate(names):
         eps = pol[n]["per_episode"]
-        ax.scatter([e["comm"] for e in eps], [e["J_x"] + e["J_e"] for e in eps], s=10, label=n, alpha=0.7)
+        ax.scatter(
+            [e["comm"] for e in eps],
+            [e["J_x"] + e["J_e"] for e in eps],
+            s=14,
+            label=n,
+            alpha=0.5,
+            marker=markers[j % len(markers)],
+            facecolors="none" if j % 2 else None,
+        )
     ax.set_xlabel("communication cost")
     ax.set_ylabel("control cost J_x + J_e")
     ax.legend(fontsize=7)
@@ -265,14 +293,25 @@ def plot_evaluation(doc: dict[str, Any], outdir: str | Path) -> list[Path]:
     paths.append(outdir / "control_vs_comm.png")
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
-    fig, axes = plt.subplots(len(names), 1, figsize=(6, 1.3 * len(names) + 0.6), sharex=True, squeeze=False)
+    from coalenv.topology import paper_name
+
+    cfg = run_platoon(doc)
+    n_masks = 1 << cfg.n_links
+    cmap = plt.get_cmap("tab10" if n_masks <= 10 else "viridis", n_masks)
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 1.3 * len(names) + 0.8), sharex=True, squeeze=False)
+    fig.subplots_adjust(left=0.28)
+    im = None
     for ax, n in zip(axes[:, 0], names):
         tops = np.array([e["topologies"] for e in pol[n]["per_episode"]][:40])
-        ax.imshow(tops, aspect="auto", interpolation="nearest", cmap="viridis", vmin=0, vmax=tops.max(initial=1))
-        ax.set_ylabel(n, fontsize=7)
+        im = ax.imshow(tops, aspect="auto", interpolation="nearest", cmap=cmap, vmin=-0.5, vmax=n_masks - 0.5)
+        ax.set_ylabel(n, fontsize=7, rotation=0, ha="right", va="center")
         ax.set_yticks([])
-    axes[-1, 0].set_xlabel("decision (1 per period); colour = link bitmask; rows = episodes")
-    fig.tight_layout()
+    width = len(pol[names[0]]["per_episode"][0]["topologies"])
+    axes[-1, 0].set_xticks(range(width))
+    axes[-1, 0].set_xticklabels([str(i) for i in range(width)], fontsize=6)
+    axes[-1, 0].set_xlabel("decision (one per period); rows = episodes (up to 40)")
+    cbar = fig.colorbar(im, ax=axes[:, 0].tolist(), ticks=range(n_masks), fraction=0.04)
+    cbar.ax.set_yticklabels([paper_name(m, cfg) for m in range(n_masks)], fontsize=6)
     paths.append(outdir / "topology_timelines.png")
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)

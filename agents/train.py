@@ -34,18 +34,47 @@ def algo_class(algo: str):
     return {"ppo": sb3.PPO, "a2c": sb3.A2C, "dqn": sb3.DQN}[algo]
 
 
+#: Constructor arguments that `train` sets itself and a hyperparameter file may not.
+RESERVED = {"self", "env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model"}
+
+
+def _read_hyperparams(p: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read the file ({exc.strerror or exc})") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{p}: not valid YAML ({' '.join(str(exc).split())})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a mapping of env ids to hyperparameters")
+    return data
+
+
 def load_hyperparams(algo: str, env_id: str, path: str | Path | None = None) -> dict[str, Any]:
-    """The hyperparameters of ``algo`` for ``env_id`` from a yaml keyed by env id."""
-    p = Path(path) if path else HYPERPARAMS_DIR / f"{algo}.yml"
-    data = yaml.safe_load(p.read_text()) or {}
-    if env_id not in data:
-        raise ConfigError(f"{p}: no hyperparameters for {env_id!r}; it has {sorted(data)}")
-    hp = dict(data[env_id])
+    """The hyperparameters of ``algo`` for ``env_id``: the shipped yaml, updated by ``path``'s entry."""
+    shipped = HYPERPARAMS_DIR / f"{algo}.yml"
+    hp = dict(_read_hyperparams(shipped).get(env_id) or {})
+    if path:
+        p = Path(path)
+        data = _read_hyperparams(p)
+        if env_id not in data:
+            raise ConfigError(f"{p}: no hyperparameters for {env_id!r}; it has {sorted(data)}")
+        hp.update(data[env_id] or {})  # the file's keys replace the shipped ones, the rest stay
+    elif not hp:
+        raise ConfigError(f"{shipped}: no hyperparameters for {env_id!r}")
     cls = algo_class(algo)
-    valid = set(inspect.signature(cls.__init__).parameters) - {"self", "env"} | {"n_envs"}
+    valid = (set(inspect.signature(cls.__init__).parameters) - RESERVED) | {"n_envs"}
     unknown = sorted(set(hp) - valid)
     if unknown:
-        raise ConfigError(f"{p}: unknown hyperparameter(s) {unknown} for {algo}; valid: {sorted(valid)}")
+        import difflib
+
+        near = {k: difflib.get_close_matches(k, sorted(valid), n=1) for k in unknown}
+        hints = "; ".join(f"{k!r}: did you mean {v[0]!r}?" for k, v in near.items() if v)
+        raise ConfigError(
+            f"{path or shipped}: unknown hyperparameter(s) {unknown} for {algo}"
+            + (f" ({hints})" if hints else "")
+            + f"; valid: {sorted(valid)}"
+        )
     return hp
 
 
@@ -116,6 +145,8 @@ def train(
             raise ValueError(f"{name}: expected an integer >= 1 but found {v!r}")
     policy = hp.pop("policy", "MlpPolicy")
     out = Path(out)
+    if not resume and ((out / "model.zip").exists() or latest_checkpoint(out) is not None):
+        raise FileExistsError(f"{out}: holds a run already; continue it with --resume or choose another --out")
     start = latest_checkpoint(out) if resume else None
     if resume:
         if start is None:
@@ -139,6 +170,10 @@ def train(
                 model.load_replay_buffer(buf)
                 break
         done = model.num_timesteps
+        if done >= timesteps:
+            print(f"{out}: already at {done} >= {timesteps} steps; nothing to train")
+        else:
+            print(f"resuming {start.name} at {done} steps")
     else:
         import copy
 
@@ -187,9 +222,9 @@ def train(
     final = out / "model.zip"
     model.save(final)
     save_checkpoint(model, out)
+    ran = model.num_timesteps - done
     (out / "train_time.txt").write_text(
-        f"{model.num_timesteps} steps; {remaining} this run in {elapsed:.1f} s "
-        f"({remaining / max(elapsed, 1e-9):.0f} env-steps/s)\n"
+        f"{model.num_timesteps} steps; {ran} this run in {elapsed:.1f} s ({ran / max(elapsed, 1e-9):.0f} env-steps/s)\n"
     )
     venv.close()
     return final

@@ -231,7 +231,8 @@ class PlatoonEnv(gym.Env):
     ``initial="random"`` (default): ``x`` uniform in a box of half-widths
     ``(5 m, 4.5 m/s, 4.5 m/s²) × init_scale`` per car, and the estimate off by
     ``±accel_error`` (10 m/s², random sign) on every ``a_i``; ``u = 0``;
-    ``ρ(0) = e(0)ᵀ𝐏e(0)``. ``initial="paper"`` is the paper's run.
+    ``ρ(0) = e(0)ᵀ𝐏e(0)``; the current topology is the one with every link on
+    (the paper's Assumption 4: a switch is decided with all links enabled). ``initial="paper"`` is the paper's run.
     ``reset(options={"initial_state": x0, "initial_estimate": xhat0})`` sets
     both (arrays of length 3N).
 

@@ -189,3 +189,30 @@ def test_deeper_oracle_is_no_worse_on_the_paper_run():
     pol = doc["policies"]
     assert pol["oracle"]["total"]["mean"] < pol["lmi"]["total"]["mean"]
     assert pol["oracle:2"]["total"]["mean"] <= pol["oracle"]["total"]["mean"] * (1 + 1e-12)
+
+
+def test_run_folders_are_not_overwritten_and_best_models_evaluate(tmp_path):
+    out = tmp_path / "run"
+    train("a2c", "coalenv/Platoon-v0", 400, 0, out, n_envs=2, progress=False, eval_freq=200)
+    with pytest.raises(FileExistsError, match="holds a run already"):
+        train("a2c", "coalenv/Platoon-v0", 400, 0, out, n_envs=2, progress=False)
+    doc = evaluate([str(out / "best" / "best_model.zip")], RunConfig(), episodes=2)
+    assert list(doc["policies"]) == ["a2c:run/best_model"]
+    assert doc["config"]["env_id"] == "coalenv/Platoon-v0" and doc["config"]["platoon"]["n_cars"] == 4
+    with pytest.raises(FileNotFoundError, match="no model there"):
+        evaluate([str(tmp_path / "missing.zip")], RunConfig(), episodes=1)
+
+
+def test_hyperparameter_files_update_the_shipped_values(tmp_path):
+    hp = tmp_path / "hp.yml"
+    hp.write_text(yaml.safe_dump({"coalenv/Platoon-v0": {"learning_rate": 1e-3}}))
+    merged = load_hyperparams("ppo", "coalenv/Platoon-v0", hp)
+    shipped = load_hyperparams("ppo", "coalenv/Platoon-v0")
+    assert merged["learning_rate"] == 1e-3 and merged["n_envs"] == shipped["n_envs"] == 8
+    for reserved in ("seed", "_init_setup_model", "tensorboard_log"):
+        hp.write_text(yaml.safe_dump({"coalenv/Platoon-v0": {reserved: 1}}))
+        with pytest.raises(ValueError, match="unknown hyperparameter"):
+            load_hyperparams("ppo", "coalenv/Platoon-v0", hp)
+    hp.write_text("coalenv/Platoon-v0: [1,")
+    with pytest.raises(ValueError, match="not valid YAML"):
+        load_hyperparams("ppo", "coalenv/Platoon-v0", hp)
