@@ -193,7 +193,7 @@ def train(
         name_prefix=CHECKPOINT_PREFIX,
         save_replay_buffer=algo == "dqn",
     )
-    stop = _InterruptCallback()
+    stop = _interrupt_callback()
     callbacks = CallbackList([c for c in (ckpt_cb, eval_cb, stop) if c is not None])
     remaining = max(0, timesteps - done)
     previous = signal.getsignal(signal.SIGINT)
@@ -265,28 +265,27 @@ def _eval_callback(run: RunConfig, out: Path, eval_freq: int, slots: int, resume
     return cb
 
 
-class _InterruptCallback:
-    """Stops learning at the next env step after SIGINT; remembers where the rollout began."""
+def _interrupt_callback():
+    """A callback that stops learning at the next env step after SIGINT (``request`` is the handler)
+    and remembers where the current rollout began."""
+    from stable_baselines3.common.callbacks import BaseCallback
 
-    def __new__(cls):
-        from stable_baselines3.common.callbacks import BaseCallback
+    class Stop(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.requested = False
+            self.rollout_start = 0
 
-        class Stop(BaseCallback):
-            def __init__(self) -> None:
-                super().__init__()
-                self.requested = False
-                self.rollout_start = 0
+        def request(self, signum, frame) -> None:
+            self.requested = True
 
-            def request(self, signum, frame) -> None:  # the SIGINT handler
-                self.requested = True
+        def _on_rollout_start(self) -> None:
+            self.rollout_start = self.model.num_timesteps
 
-            def _on_rollout_start(self) -> None:
-                self.rollout_start = self.model.num_timesteps
+        def _on_step(self) -> bool:
+            return not self.requested
 
-            def _on_step(self) -> bool:
-                return not self.requested
-
-        return Stop()
+    return Stop()
 
 
 def _check_resume_matches(out: Path, algo: str, run: RunConfig, seed: int, n_envs: int, hp, policy) -> None:

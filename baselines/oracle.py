@@ -43,7 +43,7 @@ class LookaheadOracle(_Policy):
         self.table = table
         self.depth = depth
         self.horizon_steps = int(horizon_steps)
-        self.model = EnvModel.build(table)
+        self.model = EnvModel.for_table(table)
         self.rule = SwitchingRule(table)
         self.masks = [int(m) for m in self.rule.masks]
 

@@ -276,7 +276,7 @@ class PlatoonEnv(gym.Env):
             raise ValueError(f"render_mode: expected one of {self.metadata['render_modes']} but found {render_mode!r}")
         self.render_mode = render_mode
         self.gain_table = table
-        self.model = EnvModel.build(table)
+        self.model = EnvModel.for_table(table)
         cfg = self.config
         self.n_topologies = 1 << cfg.n_links
         self.horizon_steps = int(math.ceil(round(self.options.horizon_s / cfg.ts, 9)))

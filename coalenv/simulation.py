@@ -36,6 +36,9 @@ def leader_input_column(config: PlatoonConfig) -> np.ndarray:
     return expm(m * config.ts)[:nx, nx].copy()
 
 
+_MODELS: dict[tuple, EnvModel] = {}
+
+
 @dataclass
 class EnvModel:
     """Everything an env needs per topology; arrays indexed by link bitmask.
@@ -62,6 +65,28 @@ class EnvModel:
     b0: np.ndarray  # (nx,)
     stage_weights: np.ndarray  # (nξ,): diag of Q_Λ = diag(Q_x, R, Q_e)
     owner: np.ndarray  # (nξ,): the car (0-based) that owns each variable of ξ
+
+    @classmethod
+    def for_table(cls, table: GainTable) -> EnvModel:
+        """`build`, cached per (gains, config): every env of a batch shares one model.
+
+        The model is read-only after it is built, so sharing it is safe.
+        """
+        import hashlib
+
+        h = hashlib.sha256()
+        for mask, g in table.items():  # the gains themselves: a tampered table is another model
+            h.update(mask.to_bytes(4, "little"))
+            for arr in (g.Kx, g.Ku, g.L):
+                h.update(np.ascontiguousarray(arr).tobytes())
+            h.update(np.array([g.beta, g.sigma]).tobytes())
+        key = (h.hexdigest(), table.config)
+        model = _MODELS.get(key)
+        if model is None:
+            if len(_MODELS) >= 16:
+                _MODELS.pop(next(iter(_MODELS)))
+            model = _MODELS[key] = cls.build(table)
+        return model
 
     @classmethod
     def build(cls, table: GainTable) -> EnvModel:
