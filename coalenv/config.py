@@ -261,6 +261,10 @@ def _validate_links(links: Sequence[Sequence[int]] | None, n: int) -> tuple[tupl
     return tuple(out)
 
 
+OBSERVER_METHODS = ("split", "joint")
+ANALYSIS_METHODS = ("auto", "sdp", "lyapunov")
+
+
 @dataclass(frozen=True)
 class DesignOptions:
     """How the three LMI problems of every topology are solved and checked."""
@@ -271,13 +275,22 @@ class DesignOptions:
     """Weight ε of β in the observer objective σ + ε β."""
     analysis_margin: float = 1e-3
     """Strictness of 𝔸ᵀP𝔸 - P ⪯ -(1 + margin) Q_Λ (relative to Q_Λ)."""
-    controller_margin: float = 1e-6
+    controller_margin: float = 1e-4
     """Strictness of the controller LMI (absolute, in the scaled units of the solve)."""
     observer_margin: float = 1e-9
     """Strictness of the observer LMI (absolute, 𝐏 units)."""
     tol: float = 1e-9
     """Clarabel gap and feasibility tolerances."""
     max_iter: int = 200
+    observer: str = "split"
+    """Theorem 2 as ``"split"``: one LMI per independent block, exact and fast
+    (`coalenv.design.observer_blocks`); or ``"joint"``: the paper's LMI at
+    every vertex of V_o, ``2^(m-1)`` of them (N = 8 decentralized: 8192)."""
+    analysis: str = "auto"
+    """Analysis LMI: ``"sdp"`` always; ``"auto"`` = the exact discrete-Lyapunov
+    solution where ``P_Λ`` has no structure (one coalition), the SDP elsewhere;
+    ``"lyapunov"`` = the Lyapunov solution for every topology (``P`` not in
+    ``M_Λ``: a tighter bound, without the paper's structure)."""
     processes: int = 2
     """Worker processes for the design (1 = in this process)."""
 
@@ -289,6 +302,9 @@ class DesignOptions:
             set_(self, name, _positive(name, getattr(self, name)))
         set_(self, "max_iter", _int_at_least("max_iter", self.max_iter, 1))
         set_(self, "processes", _int_at_least("processes", self.processes, 1))
+        for name, valid in (("observer", OBSERVER_METHODS), ("analysis", ANALYSIS_METHODS)):
+            if getattr(self, name) not in valid:
+                raise ConfigError(f"{name}: expected one of {valid} but found {getattr(self, name)!r}")
 
     def solver_dict(self) -> dict[str, Any]:
         """The options that change the designed numbers (not ``processes``)."""
@@ -331,7 +347,7 @@ def _read_mapping(path: str | Path, what: str) -> dict[str, Any]:
 
 
 #: Version of the design algorithm; bump when the LMIs or their post-processing change.
-DESIGN_VERSION = 1
+DESIGN_VERSION = 2
 
 
 #: The config fields that change the designed gains (costs c, κ and T do not).
@@ -351,11 +367,11 @@ DESIGN_FIELDS = (
 
 def fingerprint(config: PlatoonConfig, options: DesignOptions) -> str:
     """A hash of everything that changes a designed gain table."""
-    from .lmi import DEFAULT_SETTINGS, FALLBACK_SETTINGS
+    from .lmi import DEFAULT_SETTINGS, FALLBACK_SETTINGS, STAGE_SETTINGS
 
     cfg = config.to_dict()
     payload = {
-        "solver": {"clarabel": DEFAULT_SETTINGS, "fallbacks": list(FALLBACK_SETTINGS)},
+        "solver": {"clarabel": DEFAULT_SETTINGS, "stages": STAGE_SETTINGS, "fallbacks": list(FALLBACK_SETTINGS)},
         "design_version": DESIGN_VERSION,
         "config": {k: cfg[k] for k in DESIGN_FIELDS},
         # only the acceleration bound enters E ω (no car depends on another's Δd, Δv)

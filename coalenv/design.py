@@ -19,19 +19,23 @@ reason.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from .closedloop import closed_loop_matrix, masked_plant
 from .config import DesignOptions, PlatoonConfig
-from .lmi import Problem
+from .lmi import Problem, stage_settings
 from .model import Plant, observer_matrix, plant
+from .stagecache import StageCache, digest
+from .topology import check_mask, coalition_labels, n_topologies
+from .topology import coalitions as _coalitions
 from .topology import masks as topology_masks
-from .topology import n_topologies
 
 
 class DesignError(RuntimeError):
@@ -45,6 +49,9 @@ class VerificationError(ValueError):
 #: Relative tolerances of the numpy verification of each LMI.
 CONTROLLER_TOL = 1e-7
 OBSERVER_TOL = 1e-8
+#: The controller LMI is solved once more with its margin times this when the
+#: first solution fails the numpy check of Theorem 1.
+CONTROLLER_RETRY_FACTOR = 10.0
 #: A negative σ down to this is solver round-off and is clipped to 0; below it the topology fails.
 SIGMA_CLIP_TOL = 1e-8
 
@@ -57,7 +64,10 @@ class TopologyGains:
     analysis certificate in the units of ``Q_Λ``; ``Pz (4N, 4N)`` the
     controller certificate 𝒫 of Theorem 1; ``beta``, ``sigma`` the observer
     ellipsoid rates.  ``status`` maps each problem to the solver status and
-    ``margins`` to its verified margin (positive = holds strictly).
+    ``margins`` to its verified margin (positive = holds strictly);
+    ``sources`` says per problem whether it was ``"solved"``, read from the
+    design ``"cache"`` or ``"shared:<mask>"`` with a topology of the same
+    coalitions.
     """
 
     mask: int
@@ -71,6 +81,7 @@ class TopologyGains:
     status: dict[str, str] = field(default_factory=dict)
     margins: dict[str, float] = field(default_factory=dict)
     time: float = 0.0
+    sources: dict[str, str] = field(default_factory=dict)
 
 
 # ------------------------------------------------------------------ helpers
@@ -134,6 +145,87 @@ def observer_data(config: PlatoonConfig, mask: int) -> ObserverData:
     return ObserverData(mk["L"], a_lam, e_omega, observer_matrix(config))
 
 
+@dataclass(frozen=True)
+class ObserverBlock:
+    """One independent part of Theorem 2's LMI (see `observer_blocks`).
+
+    ``rows`` index ``x`` (the block's states), ``outs`` index ``y``;
+    ``a_lam``, ``pbold``, ``c`` and ``mask`` are restricted to them and
+    ``e_omega (V, len(rows))`` holds ``E ω`` at the block's own vertices.
+    """
+
+    rows: np.ndarray
+    outs: np.ndarray
+    a_lam: np.ndarray
+    c: np.ndarray
+    pbold: np.ndarray
+    mask: np.ndarray
+    e_omega: np.ndarray
+
+    @property
+    def has_disturbance(self) -> bool:
+        return bool(np.any(self.e_omega != 0.0))
+
+
+def observer_blocks(config: PlatoonConfig, mask: int) -> list[ObserverBlock]:
+    """Theorem 2's LMI split into independent blocks, exactly.
+
+    ``𝐏`` is block diagonal per car and ``A_Λ``, ``L_Λ`` lie in ``M_Λ``, so
+    the error dynamics are block diagonal by coalition; only ``E ω`` couples
+    them through shared columns of ``E``.  Coalitions whose rows of ``E``
+    share a nonzero column are merged; the remaining blocks see disjoint
+    columns, so ``V_o`` is a product of per-block boxes and the LMI holds
+    for all ``ω ∈ V_o`` with ``σ`` iff every block's LMI holds with some
+    ``σ_c``, ``Σ σ_c ≤ σ``, for all of its own vertices.  For the platoon a
+    car's ``a`` and ``u`` drive only the next car, so every block is one
+    coalition with at most 2 columns: ``2^(m_c-1) ≤ 2`` vertices each
+    instead of ``2^(m-1)`` for the joint LMI.
+    """
+    p = plant(config)
+    mk = topology_masks(mask, config)
+    a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
+    e_mat = np.hstack([p.A - a_lam, p.B - b_lam])
+    pbold = observer_matrix(config)
+    lab = coalition_labels(mask, config)
+    groups = sorted({int(v) for v in lab})
+    parent = {g: g for g in groups}
+
+    def find(g: int) -> int:
+        while parent[g] != g:
+            g = parent[g]
+        return g
+
+    owner_x = p.state_owner
+    cols_of = {g: set(np.flatnonzero(np.any(e_mat[lab[owner_x] == g] != 0.0, axis=0)).tolist()) for g in groups}
+    for i, gi in enumerate(groups):
+        for gj in groups[i + 1 :]:
+            if cols_of[gi] & cols_of[gj]:
+                ri, rj = find(gi), find(gj)
+                if ri != rj:
+                    parent[max(ri, rj)] = min(ri, rj)
+    root_of_car = np.array([find(int(g)) for g in lab])
+    blocks = []
+    for root in sorted(set(root_of_car.tolist())):
+        cars = root_of_car == root
+        rows = np.flatnonzero(cars[owner_x])
+        outs = np.flatnonzero(cars[p.output_owner])
+        sub = np.zeros_like(e_mat)
+        sub[rows] = e_mat[rows]
+        _, e_omega = observer_vertices(config, sub)
+        blocks.append(
+            ObserverBlock(
+                rows=rows,
+                outs=outs,
+                a_lam=a_lam[np.ix_(rows, rows)],
+                c=p.C[np.ix_(outs, rows)],
+                pbold=pbold[np.ix_(rows, rows)],
+                mask=mk["L"][np.ix_(rows, outs)],
+                e_omega=e_omega[:, rows],
+            )
+        )
+    return blocks
+
+
 def _observer_lmi(pbold, a_lam, ybold, c, e_omega, beta, sigma) -> list[np.ndarray]:
     """The observer LMI matrix of Theorem 2 at every vertex, for numeric values."""
     nx = a_lam.shape[0]
@@ -152,6 +244,45 @@ def _observer_lmi(pbold, a_lam, ybold, c, e_omega, beta, sigma) -> list[np.ndarr
         m[nx, nx + 1 :] = v
         out.append(m)
     return out
+
+
+def observer_margin(config: PlatoonConfig, mask: int, gain_l: np.ndarray, beta: float, sigma: float) -> float:
+    """Verified margin of Theorem 2's LMI over all of ``V_o`` (relative λ_min; ≥ 0 holds).
+
+    Block by block (`observer_blocks`): the smallest ``σ_c`` a block needs
+    at vertex ``w`` is ``wᵀ𝐏w + gᵀ S⁻¹ g`` with ``S = β𝐏 - A_cᵀ𝐏A_c ≻ 0``,
+    ``g = A_cᵀ𝐏w`` (Schur complement); the slack ``σ - Σ σ_c`` is shared
+    equally and every block LMI is then checked at every vertex by its
+    eigenvalues.  Passing proves the joint LMI (the blocks' quadratic forms
+    add up to it).  A negative ``σ`` slack or an indefinite ``S`` gives a
+    negative margin.
+    """
+    blocks = observer_blocks(config, mask)
+    need = []
+    for b in blocks:
+        ac = b.a_lam - gain_l[np.ix_(b.rows, b.outs)] @ b.c
+        s_mat = beta * b.pbold - ac.T @ b.pbold @ ac
+        s_min = _rel_min_eig(s_mat)
+        if s_min <= 0.0:
+            return min(s_min, -1.0)
+        if not b.has_disturbance:
+            need.append(0.0)
+            continue
+        g = b.e_omega @ b.pbold @ ac  # rows gᵀ = wᵀ𝐏A_c
+        quad = np.einsum("vi,ij,vj->v", b.e_omega, b.pbold, b.e_omega)
+        need.append(float(np.max(quad + np.einsum("vi,iv->v", g, np.linalg.solve(s_mat, g.T)))))
+    slack = sigma - sum(need)
+    if slack < 0.0:
+        return slack / max(1.0, sigma)
+    n_dist = sum(b.has_disturbance for b in blocks) or 1
+    margin = np.inf
+    for b, nd in zip(blocks, need):
+        sig_c = nd + slack / n_dist if b.has_disturbance else 0.0
+        w = b.e_omega if b.has_disturbance else np.zeros((1, b.rows.size))
+        yb = b.pbold @ gain_l[np.ix_(b.rows, b.outs)]
+        for m in _observer_lmi(b.pbold, b.a_lam, yb, b.c, w, beta, sig_c):
+            margin = min(margin, _rel_min_eig(m))
+    return float(margin)
 
 
 def _rel_min_eig(m: np.ndarray) -> float:
@@ -184,7 +315,7 @@ def design_controller(config: PlatoonConfig, mask: int, options: DesignOptions):
     )
     prob.psd(lmi, margin=options.controller_margin)
     prob.minimize(-1.0 * w.trace())
-    res = prob.solve(tol=options.tol, max_iter=options.max_iter)
+    res = prob.solve(tol=options.tol, max_iter=options.max_iter, **stage_settings("controller"))
     if not res.ok:
         return res.status, None, None, res.time
     wv = w_var.value(res.x)
@@ -196,66 +327,116 @@ def design_controller(config: PlatoonConfig, mask: int, options: DesignOptions):
 
 
 def design_observer(config: PlatoonConfig, mask: int, options: DesignOptions):
-    """Theorem 2 with a common 𝐏.  Returns ``(status, L, beta, sigma, time)``."""
-    p = plant(config)
-    od = observer_data(config, mask)
-    a_lam, e_omega, pbold = od.a_lam, od.e_omega, od.pbold
-    nx = p.n_x
+    """Theorem 2 with a common 𝐏.  Returns ``(status, L, beta, sigma, time)``.
+
+    ``options.observer == "split"`` solves the exact block decomposition of
+    `observer_blocks` (one LMI per block and vertex, shared ``β``,
+    ``σ = Σ σ_c``); ``"joint"`` solves the paper's LMI at every vertex of
+    the whole ``V_o`` (``2^(m-1)`` vertices).  Both have the same optimum.
+    """
+    if options.observer == "joint":
+        od = observer_data(config, mask)
+        blocks = [
+            ObserverBlock(
+                rows=np.arange(config.n_x),
+                outs=np.arange(config.n_y),
+                a_lam=od.a_lam,
+                c=plant(config).C,
+                pbold=od.pbold,
+                mask=od.mask,
+                e_omega=od.e_omega,
+            )
+        ]
+    else:
+        blocks = observer_blocks(config, mask)
     prob = Problem()
-    y_var = prob.matrix(od.mask)
+    y_vars = [prob.matrix(b.mask) for b in blocks]
     beta_v = prob.scalar()
-    sigma_v = prob.scalar()
-    ybold = y_var.expr()
+    sigma_vs = [prob.scalar() if b.has_disturbance else None for b in blocks]
     beta = beta_v.expr()
-    sigma = sigma_v.expr()
-    top = prob.const(pbold @ a_lam) - ybold @ p.C
-    pb_beta = beta.times(pbold)
-    for w in e_omega:
-        col = prob.const((pbold @ w)[:, None])
-        lmi = prob.block(
-            [
-                [pb_beta, None, top.T],
-                [prob.zeros(1, nx), sigma, col.T],
-                [top, col, prob.const(pbold)],
-            ]
-        )
-        prob.psd(lmi, margin=options.observer_margin)
+    objective = options.epsilon * beta
+    for b, y_var, s_var in zip(blocks, y_vars, sigma_vs):
+        nb = b.rows.size
+        top = prob.const(b.pbold @ b.a_lam) - y_var.expr() @ b.c
+        pb_beta = beta.times(b.pbold)
+        if s_var is None:
+            prob.psd(prob.block([[pb_beta, top.T], [top, prob.const(b.pbold)]]), margin=options.observer_margin)
+            continue
+        sigma = s_var.expr()
+        objective = objective + sigma
+        for w in b.e_omega:
+            col = prob.const((b.pbold @ w)[:, None])
+            lmi = prob.block(
+                [
+                    [pb_beta, None, top.T],
+                    [prob.zeros(1, nb), sigma, col.T],
+                    [top, col, prob.const(b.pbold)],
+                ]
+            )
+            prob.psd(lmi, margin=options.observer_margin)
     prob.nonneg(prob.const(1.0 - options.observer_margin) - beta)
-    prob.minimize(sigma + options.epsilon * beta)
-    res = prob.solve(tol=options.tol, max_iter=options.max_iter)
+    prob.minimize(objective)
+    res = prob.solve(tol=options.tol, max_iter=options.max_iter, **stage_settings("observer"))
     if not res.ok:
         return res.status, None, np.nan, np.nan, res.time
-    yv = y_var.value(res.x)
-    gain_l = np.linalg.solve(pbold, yv)
-    return res.status, gain_l, float(beta_v.value(res.x)[0, 0]), float(sigma_v.value(res.x)[0, 0]), res.time
+    gain_l = np.zeros((config.n_x, config.n_y))
+    for b, y_var in zip(blocks, y_vars):
+        gain_l[np.ix_(b.rows, b.outs)] = np.linalg.solve(b.pbold, y_var.value(res.x))
+    sigma_val = sum(float(s.value(res.x)[0, 0]) for s in sigma_vs if s is not None)
+    return res.status, gain_l, float(beta_v.value(res.x)[0, 0]), sigma_val, res.time
 
 
 def design_analysis(config: PlatoonConfig, mask: int, kx, ku, gain_l, options: DesignOptions):
-    """Analysis LMI.  Returns ``(status, P (7N, 7N) unscaled, time)``."""
+    """Analysis LMI.  Returns ``(status, P (7N, 7N) unscaled, time)``.
+
+    ``options.analysis``: ``"sdp"`` solves the LMI with ``P ∈ M_Λ``;
+    ``"auto"`` does the same except where ``M_Λ`` puts no zero in ``P`` (one
+    coalition), where the minimum-trace solution is exactly the solution of
+    the discrete Lyapunov equation ``𝔸ᵀP𝔸 - P = -(1 + margin) Q_Λ`` (it is
+    the least solution of the inequality in the PSD order); ``"lyapunov"``
+    uses that equation for every topology, so ``P`` is no longer in
+    ``M_Λ``: a bound at least as tight, without the structure.
+    """
+    from scipy.linalg import solve_discrete_lyapunov
+
     p = plant(config)
     mk = topology_masks(mask, config)
     a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
     amat = closed_loop_matrix(p, a_lam, b_lam, kx, ku, gain_l)
-    qs = np.diag(_q_diag(config, with_e=True)) / options.scale
+    q_full = _q_diag(config, with_e=True)
+    if options.analysis == "lyapunov" or (options.analysis == "auto" and bool(mk["P"].all())):
+        t0 = time.perf_counter()
+        pmat = solve_discrete_lyapunov(amat.T, (1.0 + options.analysis_margin) * np.diag(q_full))
+        return "Lyapunov", 0.5 * (pmat + pmat.T), time.perf_counter() - t0
+    qs = np.diag(q_full) / options.scale
     prob = Problem()
     p_var = prob.symmetric(mk["P"])
     pe = p_var.expr()
     lyap = amat.T @ pe @ amat - pe
     prob.psd(-lyap - (1.0 + options.analysis_margin) * prob.const(qs))
     prob.minimize(pe.trace())
-    res = prob.solve(tol=options.tol, max_iter=options.max_iter)
+    res = prob.solve(tol=options.tol, max_iter=options.max_iter, **stage_settings("analysis"))
     if not res.ok:
         return res.status, None, res.time
     return res.status, options.scale * p_var.value(res.x), res.time
 
 
 # ------------------------------------------------------------- verification
-def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]:
+def theorem1_margin(config: PlatoonConfig, k: np.ndarray, pz: np.ndarray) -> tuple[float, np.ndarray]:
+    """Relative λ_min of ``𝒫 - A_clᵀ𝒫A_cl - Q`` (Theorem 1 in Lyapunov form) and ``A_cl``."""
+    az, bz = _controller_matrices(plant(config))
+    acl = az + bz @ k
+    qz = np.diag(_q_diag(config, with_e=False))
+    return _rel_min_eig(pz - acl.T @ pz @ acl - qz), acl
+
+
+def verify_topology(config: PlatoonConfig, g: TopologyGains, structured_p: bool = True) -> dict[str, float]:
     """Check a gain set in numpy; raise `VerificationError` naming what failed.
 
     Checks: shapes, finiteness, structure masks (exact zeros outside
     ``M_Λ``), controller certificate and closed-loop spectral radius of the
-    ideal loop, observer LMI at every vertex with ``β ∈ (0, 1)``, ``σ ≥ 0``,
+    ideal loop, observer LMI over all of ``V_o`` (`observer_margin`) with
+    ``β ∈ (0, 1)``, ``σ ≥ 0``,
     and the analysis certificate ``𝔸ᵀP𝔸 - P + Q_Λ ≺ 0`` with ``P ≻ 0`` and
     ``ρ(𝔸) < 1``.  Returns the margins: the analysis margin and both radius
     margins are > 0 when it passes; the controller and observer margins are
@@ -273,7 +454,8 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
             raise VerificationError(f"{name}: expected shape {shape} but found {arr.shape}")
         if not np.all(np.isfinite(arr)):
             raise VerificationError(f"{name}: not finite")
-    for name, mname in (("Kx", "Kx"), ("Ku", "Ku"), ("L", "L"), ("P", "P"), ("Pz", "W")):
+    checked = (("Kx", "Kx"), ("Ku", "Ku"), ("L", "L"), ("Pz", "W")) + ((("P", "P"),) if structured_p else ())
+    for name, mname in checked:
         outside = np.abs(np.where(mk[mname], 0.0, getattr(g, name))).max(initial=0.0)
         if outside != 0.0:
             raise VerificationError(f"{name}: entries outside M_Λ are not zero (max {outside:.3g})")
@@ -283,11 +465,7 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
         raise VerificationError(f"sigma: expected a value >= 0 but found {g.sigma}")
     margins: dict[str, float] = {}
     # controller (Theorem 1, Lyapunov form on the projected gain)
-    az, bz = _controller_matrices(p)
-    acl = az + bz @ np.hstack([g.Kx, g.Ku])
-    qz = np.diag(_q_diag(config, with_e=False))
-    ctrl = g.Pz - acl.T @ g.Pz @ acl - qz
-    margins["controller"] = _rel_min_eig(ctrl)
+    margins["controller"], acl = theorem1_margin(config, np.hstack([g.Kx, g.Ku]), g.Pz)
     if margins["controller"] < -CONTROLLER_TOL:
         raise VerificationError(
             f"controller: Theorem 1 certificate violated (relative λ_min {margins['controller']:.3g})"
@@ -296,10 +474,8 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
     margins["controller_radius"] = 1.0 - rad_ctrl
     if rad_ctrl >= 1.0:
         raise VerificationError(f"controller: ideal closed loop unstable (spectral radius {rad_ctrl:.6f})")
-    # observer (Theorem 2 at every vertex)
-    od = observer_data(config, g.mask)
-    a_lam, e_omega, pbold = od.a_lam, od.e_omega, od.pbold
-    obs = min(_rel_min_eig(m) for m in _observer_lmi(pbold, a_lam, pbold @ g.L, p.C, e_omega, g.beta, g.sigma))
+    # observer (Theorem 2 over all of V_o, block by block)
+    obs = observer_margin(config, g.mask, g.L, g.beta, g.sigma)
     margins["observer"] = obs
     if obs < -OBSERVER_TOL:
         raise VerificationError(f"observer: Theorem 2 LMI violated (relative λ_min {obs:.3g})")
@@ -322,25 +498,103 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains) -> dict[str, float]
     return margins
 
 
+# ------------------------------------------------------------ cache keys
+def _solver_fingerprint(stage: str) -> dict:
+    from .lmi import DEFAULT_SETTINGS, FALLBACK_SETTINGS
+
+    return {"default": DEFAULT_SETTINGS, "stage": stage_settings(stage), "fallbacks": list(FALLBACK_SETTINGS)}
+
+
+def controller_key(config: PlatoonConfig, mask: int, options: DesignOptions) -> str:
+    """Hash of everything Theorem 1's problem for ``mask`` is built from."""
+    from .config import DESIGN_VERSION
+
+    p = plant(config)
+    mk = topology_masks(mask, config)
+    az, bz = _controller_matrices(p)
+    opts = [options.scale, options.controller_margin, options.tol, options.max_iter]
+    return digest("controller", DESIGN_VERSION, az, bz, _q_diag(config, False), mk["W"], mk["Y"], opts,
+                  _solver_fingerprint("controller"))  # fmt: skip
+
+
+def observer_key(config: PlatoonConfig, mask: int, options: DesignOptions) -> str:
+    """Hash of everything Theorem 2's problem for ``mask`` is built from."""
+    from .config import DESIGN_VERSION
+
+    p = plant(config)
+    mk = topology_masks(mask, config)
+    a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
+    e_mat = np.hstack([p.A - a_lam, p.B - b_lam])
+    omega, _ = observer_vertices(config, e_mat)
+    opts = [options.epsilon, options.observer_margin, options.tol, options.max_iter, options.observer]
+    return digest("observer", DESIGN_VERSION, a_lam, p.C, observer_matrix(config), e_mat, np.abs(omega[0]),
+                  mk["L"], opts, _solver_fingerprint("observer"))  # fmt: skip
+
+
+def analysis_key(config: PlatoonConfig, mask: int, amat: np.ndarray, options: DesignOptions) -> str:
+    """Hash of everything the analysis problem for ``mask`` with closed loop ``amat`` is built from."""
+    from .config import DESIGN_VERSION
+
+    mk = topology_masks(mask, config)
+    opts = [options.scale, options.analysis_margin, options.tol, options.max_iter, options.analysis]
+    return digest("analysis", DESIGN_VERSION, amat, _q_diag(config, True), mk["P"], opts,
+                  _solver_fingerprint("analysis"))  # fmt: skip
+
+
 # --------------------------------------------------------------- one topology
-def design_topology(config: PlatoonConfig, mask: int, options: DesignOptions) -> TopologyGains | str:
-    """Design and verify one topology; return its gains or the reason it failed."""
+def design_topology(
+    config: PlatoonConfig, mask: int, options: DesignOptions, cache: StageCache | None = None
+) -> TopologyGains | str:
+    """Design and verify one topology; return its gains or the reason it failed.
+
+    With a `StageCache`, each of the three problems is looked up by its key
+    (`controller_key`, ...) and only solved when missing; ``sources`` of the
+    result records ``"solved"`` or ``"cache"`` per problem.  Cached results
+    go through the same numpy verification as fresh ones.
+    """
     t0 = time.perf_counter()
+    cache = cache or StageCache(None)
     mk = topology_masks(mask, config)
     status: dict[str, str] = {}
-    try:
-        st, k, pz, _ = design_controller(config, mask, options)
-    except Exception as exc:  # solver missing or crashed
-        return f"controller: solver error {type(exc).__name__}: {exc}"
+    sources: dict[str, str] = {}
+    key = controller_key(config, mask, options)
+    hit = cache.get("controller", key)
+    if hit is not None:
+        (arr, meta), sources["controller"] = hit, "cache"
+        st, k, pz = meta["status"], arr["K"], arr["Pz"]
+    else:
+        try:
+            st, k, pz, _ = design_controller(config, mask, options)
+            if k is None or theorem1_margin(config, _project_k(config, mk, k), pz)[0] < -CONTROLLER_TOL:
+                # measured: near the boundary Clarabel's chordal solve can come back inaccurate
+                # (AlmostSolved, Theorem 1 violated by ~1e-3); a stricter LMI margin cures it
+                stricter = CONTROLLER_RETRY_FACTOR * options.controller_margin
+                retry = dataclasses.replace(options, controller_margin=stricter)
+                st2, k, pz, _ = design_controller(config, mask, retry)
+                st = f"{st} (retry with margin {retry.controller_margin:g}: {st2})"
+        except Exception as exc:  # solver missing or crashed
+            return f"controller: solver error {type(exc).__name__}: {exc}"
+        sources["controller"] = "solved"
+        if k is not None:
+            cache.put("controller", key, {"K": k, "Pz": pz}, {"status": st})
     status["controller"] = st
     if k is None:
         return f"controller: solver status {st}"
-    kx = np.where(mk["Kx"], k[:, : config.n_x], 0.0)
-    ku = np.where(mk["Ku"], k[:, config.n_x :], 0.0)
-    try:
-        st, gain_l, beta, sigma, _ = design_observer(config, mask, options)
-    except Exception as exc:
-        return f"observer: solver error {type(exc).__name__}: {exc}"
+    k = _project_k(config, mk, k)
+    kx, ku = k[:, : config.n_x], k[:, config.n_x :]
+    key = observer_key(config, mask, options)
+    hit = cache.get("observer", key)
+    if hit is not None:
+        (arr, meta), sources["observer"] = hit, "cache"
+        st, gain_l, beta, sigma = meta["status"], arr["L"], float(meta["beta"]), float(meta["sigma"])
+    else:
+        try:
+            st, gain_l, beta, sigma, _ = design_observer(config, mask, options)
+        except Exception as exc:
+            return f"observer: solver error {type(exc).__name__}: {exc}"
+        sources["observer"] = "solved"
+        if gain_l is not None:
+            cache.put("observer", key, {"L": gain_l}, {"status": st, "beta": beta, "sigma": sigma})
     status["observer"] = st
     if gain_l is None:
         return f"observer: solver status {st}"
@@ -348,25 +602,65 @@ def design_topology(config: PlatoonConfig, mask: int, options: DesignOptions) ->
     if sigma < -SIGMA_CLIP_TOL:
         return f"observer: σ = {sigma:.3g} < 0 beyond round-off"
     sigma = max(sigma, 0.0)  # σ ≈ -1e-10 when E = 0 (SPEC §4); raising σ only relaxes the LMI
-    try:
-        st, pmat, _ = design_analysis(config, mask, kx, ku, gain_l, options)
-    except Exception as exc:
-        return f"analysis: solver error {type(exc).__name__}: {exc}"
+    p = plant(config)
+    a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
+    key = analysis_key(config, mask, closed_loop_matrix(p, a_lam, b_lam, kx, ku, gain_l), options)
+    hit = cache.get("analysis", key)
+    if hit is not None:
+        (arr, meta), sources["analysis"] = hit, "cache"
+        st, pmat = meta["status"], arr["P"]
+    else:
+        try:
+            st, pmat, _ = design_analysis(config, mask, kx, ku, gain_l, options)
+        except Exception as exc:
+            return f"analysis: solver error {type(exc).__name__}: {exc}"
+        sources["analysis"] = "solved"
+        if pmat is not None:
+            cache.put("analysis", key, {"P": pmat}, {"status": st})
     status["analysis"] = st
     if pmat is None:
         return f"analysis: solver status {st}"
-    pmat = np.where(mk["P"], 0.5 * (pmat + pmat.T), 0.0)
+    structured = options.analysis != "lyapunov"
+    pmat = 0.5 * (pmat + pmat.T)
+    if structured:
+        pmat = np.where(mk["P"], pmat, 0.0)
     g = TopologyGains(mask, kx, ku, gain_l, pmat, pz, beta, sigma, status, {}, 0.0)
     try:
-        margins = verify_topology(config, g)
+        margins = verify_topology(config, g, structured_p=structured)
     except VerificationError as exc:
         return f"verification: {exc}"
-    return TopologyGains(mask, kx, ku, gain_l, pmat, pz, beta, sigma, status, margins, time.perf_counter() - t0)
+    return TopologyGains(
+        mask, kx, ku, gain_l, pmat, pz, beta, sigma, status, margins, time.perf_counter() - t0, sources
+    )
 
 
-def _worker(args: tuple[dict, dict, int]):
-    cfg, opt, mask = args
-    return mask, design_topology(PlatoonConfig.from_dict(cfg), mask, DesignOptions.from_dict(opt))
+def _project_k(config: PlatoonConfig, mk: dict[str, np.ndarray], k: np.ndarray) -> np.ndarray:
+    """``K = [Kx, Ku]`` with the entries outside ``M_Λ`` set to exact zeros."""
+    return np.hstack([np.where(mk["Kx"], k[:, : config.n_x], 0.0), np.where(mk["Ku"], k[:, config.n_x :], 0.0)])
+
+
+def _worker(args: tuple[dict, dict, int, str | None]):
+    cfg, opt, mask, cache_root = args
+    cache = StageCache(cache_root)
+    return mask, design_topology(PlatoonConfig.from_dict(cfg), mask, DesignOptions.from_dict(opt), cache)
+
+
+def partition_groups(config: PlatoonConfig, topologies: Iterable[int]) -> dict[int, list[int]]:
+    """Topologies grouped by their coalition partition: ``{representative: [masks...]}``.
+
+    The design of a topology depends on its links only through the
+    coalitions they make (`coalenv.topology.masks`), so one design serves
+    the whole group.  Representatives are the smallest masks.
+    """
+    groups: dict[tuple[int, ...], list[int]] = {}
+    for m in topologies:
+        groups.setdefault(tuple(coalition_labels(m, config).tolist()), []).append(int(m))
+    return {ms[0]: ms for ms in groups.values()}
+
+
+def _work_estimate(config: PlatoonConfig, mask: int) -> int:
+    """Relative cost of a topology for scheduling: the largest problems (big coalitions) first."""
+    return sum(len(c) ** 3 for c in _coalitions(mask, config))
 
 
 def design_all(
@@ -374,24 +668,35 @@ def design_all(
     options: DesignOptions,
     topologies: Iterable[int] | None = None,
     progress: bool = False,
+    cache: str | Path | None = None,
 ) -> tuple[dict[int, TopologyGains], dict[int, str]]:
-    """Design every topology (in ``options.processes`` spawned processes)."""
-    todo = list(range(n_topologies(config))) if topologies is None else list(topologies)
+    """Design every topology (in ``options.processes`` spawned processes).
+
+    One design is made per coalition partition (`partition_groups`) and
+    shared by every topology with that partition (``sources`` then says
+    ``"shared:<mask>"``).  ``cache`` is a directory for the per-problem
+    `StageCache` (None = no caching).
+    """
+    todo = list(range(n_topologies(config))) if topologies is None else [int(m) for m in topologies]
+    for m in todo:
+        check_mask(m, config)
+    groups = partition_groups(config, todo)
     gains: dict[int, TopologyGains] = {}
     dropped: dict[int, str] = {}
-    bar = _progress(len(todo), progress)
+    reps = sorted(groups, key=lambda m: -_work_estimate(config, m))
+    bar = _progress(len(reps), progress)
     opt = options.solver_dict()
-    opt["processes"] = 1
-    jobs = [(config.to_dict(), opt, m) for m in todo]
+    cache_root = None if cache is None else str(cache)
+    jobs = [(config.to_dict(), opt, m, cache_root) for m in reps]
     results = None
-    if options.processes > 1 and len(todo) > 1 and _importing_main_in_a_worker():
+    if options.processes > 1 and len(jobs) > 1 and _importing_main_in_a_worker():
         # a spawned worker re-runs an unguarded script: leave quietly, the parent designs serially
         raise SystemExit(1)
-    if options.processes > 1 and len(todo) > 1:
+    if options.processes > 1 and len(jobs) > 1:
         from concurrent.futures.process import BrokenProcessPool
 
         try:
-            results = _run_parallel(jobs, min(options.processes, len(todo)), bar)
+            results = _run_parallel(jobs, min(options.processes, len(jobs)), bar)
         except BrokenProcessPool:
             import warnings
 
@@ -403,18 +708,21 @@ def design_all(
                 stacklevel=2,
             )
             bar.close()
-            bar = _progress(len(todo), progress)
+            bar = _progress(len(reps), progress)
     if results is None:
         results = []
         for job in jobs:
             results.append(_worker(job))
             bar.update(1)
     bar.close()
-    for mask, res in results:
-        if isinstance(res, str):
-            dropped[mask] = res
-        else:
-            gains[mask] = res
+    for rep, res in results:
+        for m in groups[rep]:
+            if isinstance(res, str):
+                dropped[m] = res if m == rep else f"{res} (shared design of mask {rep})"
+            elif m == rep:
+                gains[m] = res
+            else:
+                gains[m] = dataclasses.replace(res, mask=m, sources={k: f"shared:{rep}" for k in res.sources})
     return dict(sorted(gains.items())), dict(sorted(dropped.items()))
 
 
@@ -439,9 +747,7 @@ def _run_parallel(jobs, processes: int, bar):
         ctx = mp.get_context("spawn")
         out = []
         with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as ex:
-            # largest problems first: the centralized topology has the most variables
-            order = sorted(jobs, key=lambda j: -j[2].bit_count())
-            futs = [ex.submit(_worker, j) for j in order]
+            futs = [ex.submit(_worker, j) for j in jobs]  # already ordered: largest first
             for f in as_completed(futs):
                 out.append(f.result())
                 bar.update(1)

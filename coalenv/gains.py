@@ -89,6 +89,7 @@ class GainTable:
                 "status": g.status,
                 "margins": g.margins,
                 "time": g.time,
+                "sources": g.sources,
             }
         meta = {
             "format_version": FORMAT_VERSION,
@@ -139,6 +140,7 @@ class GainTable:
                         status=dict(tm["status"]),
                         margins={k: float(v) for k, v in tm["margins"].items()},
                         time=float(tm["time"]),
+                        sources={k: str(v) for k, v in tm.get("sources", {}).items()},
                         **arr,
                     )
                 dropped = {int(k): str(v) for k, v in meta["dropped"].items()}
@@ -165,7 +167,7 @@ class GainTable:
         if verify:
             for mask, g in table.gains.items():
                 try:
-                    verify_topology(table.config, g)
+                    verify_topology(table.config, g, structured_p=table.options.analysis != "lyapunov")
                 except VerificationError as exc:
                     raise GainTableError(f"{path}: topology {mask} fails verification: {exc}") from None
         return table
@@ -212,11 +214,24 @@ def cache_path(config: PlatoonConfig, options: DesignOptions) -> Path:
     return cache_dir() / f"gains-{fingerprint(config, options)}.npz"
 
 
-def design_table(config: PlatoonConfig, options: DesignOptions | None = None, progress: bool = False) -> GainTable:
-    """Design a fresh table (no cache).  Stops if the all-links topology fails."""
+def stage_cache_dir() -> Path:
+    """Where the per-problem design cache lives: ``cache_dir() / "stages"``."""
+    return cache_dir() / "stages"
+
+
+def design_table(
+    config: PlatoonConfig,
+    options: DesignOptions | None = None,
+    progress: bool = False,
+    stage_cache: str | Path | None = None,
+) -> GainTable:
+    """Design a table, reusing per-problem results from ``stage_cache`` (None = solve all).
+
+    Stops if the all-links topology fails (Assumption 1).
+    """
     options = options or DesignOptions()
     t0 = time.perf_counter()
-    gains, dropped = design_all(config, options, progress=progress)
+    gains, dropped = design_all(config, options, progress=progress, cache=stage_cache)
     full = n_topologies(config) - 1
     if full in dropped:
         raise DesignError(
@@ -255,7 +270,7 @@ def design_gains(
                 return table
             except GainTableError as exc:
                 warnings.warn(f"rebuilding the cached gain table: {exc}", stacklevel=2)
-        table = design_table(config, options, progress=progress)
+        table = design_table(config, options, progress=progress, stage_cache=stage_cache_dir())
         try:
             table.save(path)
         except OSError as exc:  # a read-only cache is not fatal
@@ -271,4 +286,5 @@ __all__ = [
     "cache_path",
     "design_gains",
     "design_table",
+    "stage_cache_dir",
 ]

@@ -231,6 +231,24 @@ class Problem:
 #: decomposition solve structured analysis LMIs that otherwise stop with
 #: NumericalError.
 DEFAULT_SETTINGS: dict[str, object] = {"static_regularization_constant": 1e-7}
+#: Per-problem changes on top of `DEFAULT_SETTINGS` (measured on N = 6, docs/choices.md):
+#: the controller LMI needs Clarabel's own static regularisation 1e-8 (with 1e-7,
+#: 13 of 32 structured topologies failed the numpy check of Theorem 1, relative
+#: λ_min down to -1e-3) and solves about twice as fast without the compact
+#: chordal format (all links 5.5 s -> 2.8 s).  Turning equilibration off was
+#: faster still but failed verification on 18 of 32.
+STAGE_SETTINGS: dict[str, dict[str, object]] = {
+    "controller": {"static_regularization_constant": 1e-8, "chordal_decomposition_compact": False},
+    "observer": {},
+    "analysis": {},
+}
+
+
+def stage_settings(stage: str) -> dict[str, object]:
+    """The Clarabel overrides of one design problem (``controller``, ``observer``, ``analysis``)."""
+    return dict(STAGE_SETTINGS[stage])
+
+
 #: Tried in order when a solve ends with a status `status_ok` rejects.
 FALLBACK_SETTINGS: tuple[dict[str, object], ...] = ({"chordal_decomposition_enable": False},)
 

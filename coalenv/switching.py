@@ -16,6 +16,17 @@ box vertices.  Writing ``x = x̂ + D s`` with signs ``s ∈ {±1}^(3N)``,
 and splitting ``s = [s1; s2]`` the value is ``c + t1[a] + t2[b] + C[a, b]``
 with two small tables and one cross table ``C = 2 S1 H12 S2ᵀ``: exact, with
 ``2^(n/2)`` rows instead of ``2^n`` (SPEC §3).
+
+The box has ``2^(3N)`` vertices, so beyond N = 6 (`MAX_BOX_STATES`) the
+rule can instead take the exact maximum over the ellipsoid itself
+(``method="ellipsoid"``): with ``δ = x - x̂ = sqrt(ρ) T z``, ``T Tᵀ = 𝐏⁻¹``,
+the problem is ``max_{‖z‖ ≤ 1} c + 2 bᵀz + zᵀ D z``, a trust-region
+subproblem.  The eigenvectors of ``Tᵀ H T`` do not depend on ``x̂``, ``u``
+or ``ρ``; they are computed once per topology (O(n³)), and each decision
+solves the secular equation for the dual ``min_{t > μ_max} t + Σ b_i²/(t - μ_i)``
+by a safeguarded Newton iteration in O(n²).  The ellipsoid lies inside
+the box, so this bound is never above the box's and keeps the same
+guarantee (``x ∈ E(𝐏, x̂, ρ)``).
 """
 
 from __future__ import annotations
@@ -30,6 +41,25 @@ from .topology import n_links_on
 
 #: Largest state dimension the exact vertex enumeration accepts (N = 6).
 MAX_BOX_STATES = 18
+#: Worst-case methods of `SwitchingRule`; ``"auto"`` = box up to N = 6, else ellipsoid.
+WORST_CASE_METHODS = ("auto", "box", "ellipsoid")
+#: Newton iterations of the secular equation (it converges in < 10 from the left).
+_SECULAR_ITERS = 60
+
+
+def resolve_method(method: str, n_x: int) -> str:
+    """``"box"`` or ``"ellipsoid"`` for ``method`` at state dimension ``n_x``; errors name the fix."""
+    if method not in WORST_CASE_METHODS:
+        raise ValueError(f"worst_case: expected one of {WORST_CASE_METHODS} but found {method!r}")
+    if method == "auto":
+        return "box" if n_x <= MAX_BOX_STATES else "ellipsoid"
+    if method == "box" and n_x > MAX_BOX_STATES:
+        raise ValueError(
+            f"worst_case='box': the box has 2^{n_x} vertices; the exact enumeration accepts at most "
+            f"{MAX_BOX_STATES} states (N <= 6) but found {n_x} (N = {n_x // 3}); "
+            "use worst_case='ellipsoid' (the exact maximum over the ellipsoid, a tighter bound)"
+        )
+    return method
 
 
 def sign_table(n: int) -> np.ndarray:
@@ -48,17 +78,13 @@ class SwitchingRule:
         Certified gains; only the topologies in it are candidates.
     """
 
-    def __init__(self, table: GainTable) -> None:
+    def __init__(self, table: GainTable, method: str = "auto") -> None:
         cfg = table.config
         self.config = cfg
         self.table = table
         self.masks = np.array(table.masks, dtype=np.int64)
         nx, nu = cfg.n_x, cfg.n_u
-        if nx > MAX_BOX_STATES:
-            raise ValueError(
-                f"box vertex maximum: expected at most {MAX_BOX_STATES} states (N <= 6) "
-                f"but found {nx}; use the ellipsoid method for longer platoons"
-            )
+        self.method = resolve_method(method, nx)
         self.n_x = nx
         self.n_u = nu
         p = np.stack([table[m].P for m in self.masks])  # (K, nξ, nξ)
@@ -67,13 +93,25 @@ class SwitchingRule:
         self._pm = p @ m_sel  # (K, nξ, nx)
         self._h = np.einsum("ij,kjl->kil", m_sel.T, self._pm)  # Mᵀ P M, (K, nx, nx)
         self.comm = np.array([cfg.kappa_steps * cfg.link_cost * n_links_on(int(m)) for m in self.masks])
-        self._d = np.sqrt(np.diag(np.linalg.inv(observer_matrix(cfg))))
-        n1 = nx // 2
-        self._n1 = n1
-        self._s1 = sign_table(n1)
-        self._s2 = sign_table(nx - n1)
-        self._o1 = np.einsum("ai,aj->aij", self._s1, self._s1).reshape(len(self._s1), -1)
-        self._o2 = np.einsum("ai,aj->aij", self._s2, self._s2).reshape(len(self._s2), -1)
+        pbold = observer_matrix(cfg)
+        self._d = np.sqrt(np.diag(np.linalg.inv(pbold)))
+        if self.method == "box":
+            n1 = nx // 2
+            self._n1 = n1
+            self._s1 = sign_table(n1)
+            self._s2 = sign_table(nx - n1)
+            self._o1 = np.einsum("ai,aj->aij", self._s1, self._s1).reshape(len(self._s1), -1)
+            self._o2 = np.einsum("ai,aj->aij", self._s2, self._s2).reshape(len(self._s2), -1)
+        else:
+            # T with T Tᵀ = 𝐏⁻¹ (T = L⁻ᵀ for 𝐏 = L Lᵀ): δ = sqrt(ρ) T z maps the unit ball onto E
+            t_mat = np.linalg.inv(np.linalg.cholesky(pbold)).T
+            h_t = np.einsum("ji,kjl,lm->kim", t_mat, self._h, t_mat)
+            mu, vec = np.linalg.eigh(0.5 * (h_t + h_t.transpose(0, 2, 1)))  # ascending
+            self._mu = np.maximum(mu[:, ::-1], 0.0)  # descending, (K, nx); H ⪰ 0
+            vt = vec[:, :, ::-1].transpose(0, 2, 1)  # rows = eigenvectors
+            # b / sqrt(ρ) = Vᵀ Tᵀ Mᵀ P [x̂; u; 0] = G [x̂; u]
+            self._g = np.einsum("kij,jl,klm->kim", vt, t_mat.T, self._pm.transpose(0, 2, 1)[:, :, : nx + nu])
+            self._p11 = np.ascontiguousarray(p[:, : nx + nu, : nx + nu])
 
     def half_widths(self, rho: float | np.ndarray) -> np.ndarray:
         """Half-widths ``sqrt(ρ (𝐏⁻¹)_jj)`` of the box around ``E(𝐏, x̂, ρ)``.
@@ -87,11 +125,13 @@ class SwitchingRule:
         return np.sqrt(r)[..., None] * self._d
 
     def worst_case(self, xhat: np.ndarray, u: np.ndarray, rho: float | np.ndarray) -> np.ndarray:
-        """``max ξᵀ P_Λ ξ`` over the box vertices, for every topology; shape ``(K,)``.
+        """``max ξᵀ P_Λ ξ`` over the box vertices or the ellipsoid, for every topology; ``(K,)``.
 
         ``rho`` is the agents' bound (a scalar), or one bound per topology
         (shape ``(K,)``, the paper's per-candidate bookkeeping).
         """
+        if self.method == "ellipsoid":
+            return self._worst_case_ellipsoid(xhat, u, rho)[0]
         xi0 = np.concatenate([xhat, u, np.zeros(self.n_x)])
         pxi = self._p @ xi0  # (K, nξ)
         c = pxi @ xi0  # (K,)
@@ -107,6 +147,49 @@ class SwitchingRule:
         total = cross + t1[:, :, None] + t2[:, None, :]
         return c + total.reshape(k, -1).max(axis=1)
 
+    def _worst_case_ellipsoid(self, xhat, u, rho) -> tuple[np.ndarray, np.ndarray]:
+        """``(upper, lower)``: the dual value at the Newton iterate and the primal value at its point.
+
+        Both bound the exact maximum (``lower ≤ max ≤ upper``); their gap is
+        at round-off when the iteration has converged.
+        """
+        r = np.asarray(rho, dtype=float)
+        if not np.all(np.isfinite(r)) or np.any(r < 0):
+            raise ValueError(f"rho: expected finite values >= 0 but found {rho!r}")
+        k = len(self.masks)
+        r = np.broadcast_to(r, (k,))
+        w = np.concatenate([xhat, u])
+        c = np.einsum("i,kij,j->k", w, self._p11, w)
+        b = np.sqrt(r)[:, None] * (self._g @ w)  # (K, nx)
+        mu = r[:, None] * self._mu  # (K, nx), descending
+        b2 = b * b
+        scale = np.maximum(mu[:, 0], np.sqrt(b2.sum(axis=1)))
+        live = scale > 0.0  # ρ = 0 or a zero certificate: the maximum is c
+        scale = np.where(live, scale, 1.0)
+        # t0 = μ_max + |b_1| <= t*: that term alone makes ‖y(t0)‖ >= 1 (left of the root)
+        t_lo = mu[:, 0] + np.maximum(np.abs(b[:, 0]), 1e-13 * scale)
+        t = t_lo.copy()
+        for _ in range(_SECULAR_ITERS):
+            d = t[:, None] - mu
+            q2 = (b2 / (d * d)).sum(axis=1)
+            q3 = (b2 / (d * d * d)).sum(axis=1)
+            s_norm = np.sqrt(q2)
+            step = np.where(q3 > 0.0, s_norm * s_norm * (s_norm - 1.0) / np.where(q3 > 0.0, q3, 1.0), 0.0)
+            t_new = np.maximum(t + step, t_lo)  # ψ is concave: Newton from the left stays left
+            if np.all(np.abs(t_new - t) <= 1e-15 * scale):
+                t = t_new
+                break
+            t = t_new
+        d = t[:, None] - mu
+        upper = c + t + (b2 / d).sum(axis=1)
+        y = b / d
+        ny = np.linalg.norm(y, axis=1)
+        y = y / np.where(ny > 1.0, ny, 1.0)[:, None]  # feasible point
+        lower = c + 2.0 * (b * y).sum(axis=1) + (mu * y * y).sum(axis=1)
+        upper = np.where(live, upper, c)
+        lower = np.where(live, lower, c)
+        return upper, lower
+
     def costs(self, xhat: np.ndarray, u: np.ndarray, rho: float | np.ndarray) -> np.ndarray:
         """``r_Λ`` of every topology in ``self.masks``."""
         return self.worst_case(xhat, u, rho) + self.comm
@@ -119,6 +202,33 @@ class SwitchingRule:
         if cur.size and r[cur[0]] <= r[best]:
             return int(current)
         return int(self.masks[best])
+
+
+def worst_case_ellipsoid_reference(
+    p: np.ndarray, xhat: np.ndarray, u: np.ndarray, pbold: np.ndarray, rho: float
+) -> float:
+    """Slow reference for the ellipsoid maximum: the S-lemma SDP, solved by cvxpy with Clarabel.
+
+    ``max f(δ)`` over ``δᵀ𝐏δ <= ρ`` equals ``min γ`` over ``λ >= 0`` with
+    ``[[γ - c - λρ, -gᵀ], [-g, λ𝐏 - H]] ⪰ 0`` (lossless for one quadratic
+    constraint); an independent path from the secular-equation solver.
+    """
+    import cvxpy as cp
+
+    nx = xhat.size
+    m_sel = np.vstack([np.eye(nx), np.zeros((u.size, nx)), -np.eye(nx)])
+    xi0 = np.concatenate([xhat, u, np.zeros(nx)])
+    c = float(xi0 @ p @ xi0)
+    g = m_sel.T @ p @ xi0
+    h = m_sel.T @ p @ m_sel
+    s = max(1.0, abs(c))  # solve in units of c
+    gam = cp.Variable()
+    lam = cp.Variable(nonneg=True)
+    top = cp.reshape(gam - (c + lam * rho) / s, (1, 1), order="C")
+    mat = cp.bmat([[top, -g[None, :] / s], [-g[:, None] / s, (lam * pbold - h) / s]])
+    prob = cp.Problem(cp.Minimize(gam), [0.5 * (mat + mat.T) >> 0])
+    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    return float(gam.value) * s
 
 
 def worst_case_bruteforce(p: np.ndarray, xhat: np.ndarray, u: np.ndarray, hw: np.ndarray) -> float:

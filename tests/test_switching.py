@@ -80,8 +80,13 @@ def test_sign_table():
 
 def test_box_limit_suggests_ellipsoid(rng):
     cfg = PlatoonConfig(n_cars=7, links=[(1, 2)])
-    with pytest.raises(ValueError, match="ellipsoid"):
-        SwitchingRule(_fake_table(cfg, rng))
+    table = _fake_table(cfg, rng)
+    with pytest.raises(ValueError, match="worst_case='ellipsoid'"):
+        SwitchingRule(table, method="box")
+    assert SwitchingRule(table).method == "ellipsoid"  # auto beyond N = 6
+    assert SwitchingRule(_fake_table(PlatoonConfig(n_cars=6, links=[(1, 2)]), rng)).method == "box"
+    with pytest.raises(ValueError, match="expected one of"):
+        SwitchingRule(table, method="sphere")
 
 
 def test_per_topology_rho_equals_scalar_calls(paper_table, rng):
