@@ -93,8 +93,8 @@ def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     e.add_argument(
         "--policies",
         default="lmi,centralized,decentralized,random,oracle",
-        help="comma-separated: lmi, centralized, decentralized, random, oracle (oracle:D looks D periods "
-        "ahead), or paths to trained models",
+        help="comma-separated: lmi (lmi:box, lmi:ellipsoid pick its worst case), centralized, decentralized, "
+        "random, oracle (oracle:D looks D periods ahead), or paths to trained models",
     )
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=0, help="selects the held-out set (never used in training)")

@@ -87,6 +87,10 @@ def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner:
     if m:  # a deeper lookahead: oracle:D tries every sequence of D topologies
         env = run.make_env(observe="true")
         return PolicyRunner(name, LookaheadOracle.from_env(env, depth=int(m.group(1))), env)
+    m = re.fullmatch(r"lmi:(box|ellipsoid)", name)
+    if m:  # the LMI switcher with an explicit worst-case method
+        env = run.make_env()
+        return PolicyRunner(name, LMISwitcher.from_env(env, worst_case=m.group(1)), env)
     if name in BUILTIN:
         env = run.make_env(observe="true") if name == "oracle" else run.make_env()
         policy = {
@@ -101,7 +105,8 @@ def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner:
     if not path.exists():
         if "/" in name or name.endswith(".zip"):
             raise FileNotFoundError(f"{name}: no model there")
-        raise unknown_name_error("policy", name, [*BUILTIN, "oracle:DEPTH", "PATH_TO_MODEL"])
+        valid = [*BUILTIN, "lmi:box", "lmi:ellipsoid", "oracle:DEPTH", "PATH_TO_MODEL"]
+        raise unknown_name_error("policy", name, valid)
     return load_model_runner(path, run)
 
 

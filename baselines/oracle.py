@@ -32,9 +32,19 @@ class LookaheadOracle(_Policy):
         Episode length in plant steps (the plan runs to its end).
     depth :
         Periods searched exhaustively (``8^depth`` plans for the paper's platoon).
+    worst_case :
+        The base LMI switcher's worst-case method (see `LMISwitcher`).
     """
 
-    def __init__(self, table, layout, horizon_steps: int, depth: int = 1, action_format: str = "discrete") -> None:
+    def __init__(
+        self,
+        table,
+        layout,
+        horizon_steps: int,
+        depth: int = 1,
+        action_format: str = "discrete",
+        worst_case: str = "auto",
+    ) -> None:
         super().__init__(table.config, layout, action_format)
         if not layout.privileged:
             raise ValueError("LookaheadOracle needs the true state: make the env with observe='true'")
@@ -44,14 +54,14 @@ class LookaheadOracle(_Policy):
         self.depth = depth
         self.horizon_steps = int(horizon_steps)
         self.model = EnvModel.for_table(table)
-        self.rule = SwitchingRule(table)
+        self.rule = SwitchingRule(table, worst_case)
         self.masks = [int(m) for m in self.rule.masks]
 
     @classmethod
-    def from_env(cls, env: Any, depth: int = 1) -> LookaheadOracle:
+    def from_env(cls, env: Any, depth: int = 1, worst_case: str = "auto") -> LookaheadOracle:
         table, layout, fmt = cls._env_parts(env)
         base = getattr(env, "unwrapped", env)
-        return cls(table, layout, base.horizon_steps, depth, fmt)
+        return cls(table, layout, base.horizon_steps, depth, fmt, worst_case)
 
     def _decide(self, f: dict[str, np.ndarray], i: int) -> int:
         cfg = self.config

@@ -83,18 +83,27 @@ class LMISwitcher(_Policy):
 
     ``r_Λ = max over the box around E(𝐏, x̂, ρ) of ξᵀ P_Λ ξ + κ c |Λ|``,
     computed exactly by split vertex enumeration (`coalenv.switching`).
-    Ties keep the current topology.
+    Ties keep the current topology.  ``worst_case="ellipsoid"`` takes the
+    exact maximum over the ellipsoid instead of its box (a tighter bound on
+    the same guarantee); ``"auto"`` (default) is the box up to N = 6 and the
+    ellipsoid beyond, and ``"box"`` beyond N = 6 is an error.
     """
 
-    def __init__(self, table: GainTable, layout: ObservationLayout, action_format: str = "discrete") -> None:
+    def __init__(
+        self,
+        table: GainTable,
+        layout: ObservationLayout,
+        action_format: str = "discrete",
+        worst_case: str = "auto",
+    ) -> None:
         super().__init__(table.config, layout, action_format)
         self.table = table
-        self.rule = SwitchingRule(table)
+        self.rule = SwitchingRule(table, worst_case)
 
     @classmethod
-    def from_env(cls, env: Any) -> LMISwitcher:
+    def from_env(cls, env: Any, worst_case: str = "auto") -> LMISwitcher:
         table, layout, fmt = cls._env_parts(env)
-        return cls(table, layout, fmt)
+        return cls(table, layout, fmt, worst_case)
 
     def _decide(self, f: dict[str, np.ndarray], i: int) -> int:
         return self.rule.choose(f["xhat"][i], f["u"][i], float(f["rho"][i]), int(f["topology"][i]))

@@ -212,18 +212,19 @@ def fixed_chooser(mask: int) -> Chooser:
 RHO_MODES = ("active", "per_candidate")
 
 
-def lmi_chooser(table: GainTable, rho_mode: str = "active") -> Chooser:
+def lmi_chooser(table: GainTable, rho_mode: str = "active", worst_case: str = "auto") -> Chooser:
     """The paper's switching rule as a chooser.
 
     ``rho_mode="active"`` (default) scores every candidate with the one bound
     ``ρ`` that the loop keeps for the active topology.  ``"per_candidate"``
     follows the paper's pseudo-code literally: each candidate keeps its own
     ``ρ_Λ``, advanced by ``ρ_Λ ← β_Λ^T ρ_Λ + Σ_i β_Λ^i σ_Λ`` at every
-    decision (including the first) before it is scored.
+    decision (including the first) before it is scored.  ``worst_case``
+    picks the box or the ellipsoid maximum (`coalenv.switching`).
     """
     if rho_mode not in RHO_MODES:
         raise ValueError(f"rho_mode: expected one of {RHO_MODES} but found {rho_mode!r}")
-    rule = SwitchingRule(table)
+    rule = SwitchingRule(table, worst_case)
     if rho_mode == "active":
 
         def choose(k, xhat, u, rho, current):  # noqa: ARG001

@@ -188,7 +188,8 @@ class SwitchingRule:
         lower = c + 2.0 * (b * y).sum(axis=1) + (mu * y * y).sum(axis=1)
         upper = np.where(live, upper, c)
         lower = np.where(live, lower, c)
-        return upper, lower
+        # at convergence both agree to round-off; never report less than a point actually reached
+        return np.maximum(upper, lower), lower
 
     def costs(self, xhat: np.ndarray, u: np.ndarray, rho: float | np.ndarray) -> np.ndarray:
         """``r_Λ`` of every topology in ``self.masks``."""

@@ -10,6 +10,8 @@ from hypothesis import strategies as st
 from coalenv import DesignOptions, PlatoonConfig
 from coalenv.closedloop import closed_loop_matrix, masked_plant
 from coalenv.design import (
+    CONTROLLER_TOL,
+    OBSERVER_TOL,
     DesignError,
     VerificationError,
     _controller_matrices,
@@ -17,7 +19,6 @@ from coalenv.design import (
     design_topology,
     verify_topology,
 )
-from coalenv.design import CONTROLLER_TOL, OBSERVER_TOL
 from coalenv.gains import design_table
 from coalenv.model import plant
 from coalenv.topology import masks, n_topologies
