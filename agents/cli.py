@@ -102,6 +102,57 @@ def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--json", help="write JSON here, and the CSV and markdown table beside it")
     e.add_argument("--plots", help="write the plots to this folder")
     e.set_defaults(func=cmd_evaluate)
+    add_bench_command(sub)
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers but found {text!r}") from None
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .bench import run_bench
+
+    design = args.sizes if args.design_sizes is None else args.design_sizes
+    design = [n for n in design if n <= args.design_max_n]
+    result = run_bench(
+        args.sizes,
+        design,
+        Path(args.out),
+        processes=args.processes,
+        repeats=args.repeats,
+        ppo_steps=args.ppo_steps,
+        env_steps=args.env_steps,
+        cache_dir=Path(args.cache_dir) if args.cache_dir else None,
+    )
+    print(f"wrote {Path(args.out) / 'scaling.md'} (and .json, .png)")
+    if args.json:
+        import json
+
+        p = Path(args.json)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(result, indent=1) + "\n")
+        print(f"wrote {p}")
+    return 0
+
+
+def add_bench_command(sub: argparse._SubParsersAction) -> None:
+    b = sub.add_parser("bench", help="scaling in N: design, decision, env and PPO speed (table and plot)")
+    b.add_argument("--sizes", type=_int_list, default=[2, 3, 4, 5, 6, 7, 8], help="platoon sizes N (2..10)")
+    b.add_argument("--design-sizes", type=_int_list, help="sizes to design from scratch (default: --sizes)")
+    b.add_argument("--design-max-n", type=int, default=8, help="skip the from-scratch design above this N (default 8)")
+    b.add_argument("--processes", type=int, default=2, help="design worker processes (default 2)")
+    b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--ppo-steps", type=int, default=8192, help="PPO steps per N (0 = skip)")
+    b.add_argument("--env-steps", type=int, default=2000)
+    b.add_argument("--out", default="benchmarks/results", help="folder for scaling.md/.json/.png")
+    b.add_argument("--cache-dir", help="gain tables for the non-design columns (default benchmarks/runs/cache)")
+    b.add_argument("--json", help="also write the results here")
+    b.set_defaults(func=cmd_bench)
 
 
 def main(argv: list[str] | None = None) -> int:

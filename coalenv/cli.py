@@ -14,7 +14,8 @@ import sys
 import time
 from pathlib import Path
 
-from .config import DesignOptions, PlatoonConfig
+from .config import ANALYSIS_METHODS, OBSERVER_METHODS, DesignOptions, PlatoonConfig
+from .switching import WORST_CASE_METHODS
 
 #: Longest horizon `coalenv reproduce` accepts [s] (1000 s takes about 4 s).
 MAX_HORIZON_S = 3600.0
@@ -25,11 +26,12 @@ def _load_config(path: str | None) -> PlatoonConfig:
 
 
 def cmd_design(args: argparse.Namespace) -> int:
-    from .gains import design_table
+    from .gains import design_table, stage_cache_dir
 
     config = _load_config(args.config)
-    options = DesignOptions(processes=args.processes)
-    table = design_table(config, options, progress=not args.no_progress)
+    options = DesignOptions(processes=args.processes, observer=args.observer, analysis=args.analysis)
+    cache = None if args.no_cache else stage_cache_dir()
+    table = design_table(config, options, progress=not args.no_progress, stage_cache=cache)
     print(table.report())
     if args.out:
         path = table.save(args.out)
@@ -45,6 +47,7 @@ def cmd_design(args: argparse.Namespace) -> int:
                     "beta": g.beta,
                     "sigma": g.sigma,
                     "time_s": g.time,
+                    "sources": g.sources,
                 }
                 for m, g in table.items()
             },
@@ -112,7 +115,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         _pyplot()  # fail before the run when matplotlib is missing
     config = _load_config(args.config)
     table = GainTable.load(args.table, config) if args.table else design_gains(config, progress=True)
-    results = reproduce(table, horizon_s=args.horizon)
+    results = reproduce(table, horizon_s=args.horizon, worst_case=args.worst_case)
     steps = len(results["coalitional"].t)
     summary = reproduce_summary(results, steps)
     print(f"gain table: {table.source} ({len(table)} certified topologies)")
@@ -149,6 +152,24 @@ def build_parser(extra=None) -> argparse.ArgumentParser:
         default=DesignOptions().processes,
         help="worker processes for the design (default %(default)s; 1 = in this process)",
     )
+    d.add_argument(
+        "--observer",
+        choices=OBSERVER_METHODS,
+        default=DesignOptions().observer,
+        help="Theorem 2 as exact independent blocks (split, default) or the paper's one joint LMI",
+    )
+    d.add_argument(
+        "--analysis",
+        choices=ANALYSIS_METHODS,
+        default=DesignOptions().analysis,
+        help="analysis LMI: auto (Lyapunov equation where P has no structure, exact), sdp, or lyapunov "
+        "(every topology, P without the M_Λ structure)",
+    )
+    d.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="solve every problem afresh (default: reuse per-problem results from the design cache)",
+    )
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.set_defaults(func=cmd_design)
 
@@ -160,6 +181,13 @@ def build_parser(extra=None) -> argparse.ArgumentParser:
     )
     r.add_argument("--config", help="PlatoonConfig as .json/.yml (N must be 4)")
     r.add_argument("--table", help="use this gain-table .npz instead of the shipped/cached one")
+    r.add_argument(
+        "--worst-case",
+        choices=WORST_CASE_METHODS,
+        default="auto",
+        help="the switching rule's maximum: over the box's vertices (the paper's, auto for N <= 6) "
+        "or over the ellipsoid itself (exact, tighter)",
+    )
     r.set_defaults(func=cmd_reproduce)
     if extra is not None:
         extra(sub)

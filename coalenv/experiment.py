@@ -247,8 +247,10 @@ def lmi_chooser(table: GainTable, rho_mode: str = "active", worst_case: str = "a
     return choose_pc
 
 
-def reproduce(table: GainTable, horizon_s: float = PAPER_HORIZON_S, rho_mode: str = "active") -> dict[str, Trajectory]:
-    """Run the three schemes of the paper from its initial condition."""
+def reproduce(
+    table: GainTable, horizon_s: float = PAPER_HORIZON_S, rho_mode: str = "active", worst_case: str = "auto"
+) -> dict[str, Trajectory]:
+    """Run the three schemes of the paper from its initial condition (``worst_case``: see `lmi_chooser`)."""
     cfg = table.config
     x0, xhat0 = paper_initial_condition(cfg)
     h = float(horizon_s)
@@ -263,7 +265,7 @@ def reproduce(table: GainTable, horizon_s: float = PAPER_HORIZON_S, rho_mode: st
                 f"{table.dropped.get(mask, 'not designed')}"
             )
     return {
-        "coalitional": run_closed_loop(table, lmi_chooser(table, rho_mode), x0, xhat0, steps),
+        "coalitional": run_closed_loop(table, lmi_chooser(table, rho_mode, worst_case), x0, xhat0, steps),
         "centralized": run_closed_loop(table, fixed_chooser(full), x0, xhat0, steps),
         "decentralized": run_closed_loop(table, fixed_chooser(0), x0, xhat0, steps),
     }

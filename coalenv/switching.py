@@ -43,8 +43,11 @@ from .topology import n_links_on
 MAX_BOX_STATES = 18
 #: Worst-case methods of `SwitchingRule`; ``"auto"`` = box up to N = 6, else ellipsoid.
 WORST_CASE_METHODS = ("auto", "box", "ellipsoid")
-#: Newton iterations of the secular equation (it converges in < 10 from the left).
-_SECULAR_ITERS = 60
+#: Most Newton iterations of the secular equation (measured: 4-5 reach round-off).
+_SECULAR_ITERS = 30
+#: Stop when every Newton step is below this, relative to the problem's scale
+#: (convergence is quadratic: the next step would be ~ its square).
+_SECULAR_STEP_TOL = 1e-12
 
 
 def resolve_method(method: str, n_x: int) -> str:
@@ -176,7 +179,7 @@ class SwitchingRule:
             s_norm = np.sqrt(q2)
             step = np.where(q3 > 0.0, s_norm * s_norm * (s_norm - 1.0) / np.where(q3 > 0.0, q3, 1.0), 0.0)
             t_new = np.maximum(t + step, t_lo)  # ψ is concave: Newton from the left stays left
-            if np.all(np.abs(t_new - t) <= 1e-15 * scale):
+            if np.all(np.abs(t_new - t) <= _SECULAR_STEP_TOL * scale):
                 t = t_new
                 break
             t = t_new

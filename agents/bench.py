@@ -1,0 +1,326 @@
+"""`coalenv bench`: how design, decisions, the env and PPO scale with the platoon size N.
+
+For every N (the chain graph, ``2^(N-1)`` topologies) it measures, in one run:
+
+- **design**: a fresh design of every topology from scratch (no cache, in a
+  new process with ``--processes`` workers), wall time in all and per
+  topology, the median single-topology solve time, the topologies dropped
+  and the peak resident memory of the parent and of its largest worker;
+- **decision**: one `SwitchingRule.choose` over every certified topology,
+  for the box method (N <= 6) and the ellipsoid method, median of
+  ``--repeats`` blocks of calls at states drawn from the env;
+- **env**: ``coalenv/Platoon-v0`` steps per second (one step = one decision
+  period), random certified topologies;
+- **PPO**: Stable-Baselines3 PPO training frames per second with the
+  shipped hyperparameters (8 envs, one torch thread); skipped with a note
+  when the RL extra is missing.
+
+Everything runs on one BLAS thread per process.  Tables designed for the
+decision, env and PPO columns are kept in ``--cache-dir`` (default
+``benchmarks/runs/cache``), so a second run only re-measures.  Writes
+``scaling.md``, ``scaling.json`` and ``scaling.png`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "RAYON_NUM_THREADS")
+
+
+def _design_in_subprocess(n: int, processes: int, cache_dir: Path) -> dict[str, Any]:
+    """A fresh design of the N-car chain in a new process; the table is saved to the bench cache."""
+    env = {**os.environ, **dict.fromkeys(THREAD_VARS, "1"), "COALENV_CACHE_DIR": str(cache_dir)}
+    cmd = [sys.executable, "-m", "agents.bench", "--_design", str(n), "--processes", str(processes)]
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"bench: the design of N={n} failed:\n{proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _peak_rss_mb() -> float:
+    """This process' peak resident memory (VmHWM, which, unlike ru_maxrss, starts afresh at exec)."""
+    import resource
+
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _design_child(n: int, processes: int) -> None:
+    import resource
+
+    from coalenv import DesignOptions, PlatoonConfig
+    from coalenv.gains import cache_path, design_table
+
+    cfg = PlatoonConfig(n_cars=n)
+    opt = DesignOptions(processes=processes)
+    t0 = time.perf_counter()
+    table = design_table(cfg, opt)  # no per-problem cache: every problem is solved
+    wall = time.perf_counter() - t0
+    table.save(cache_path(cfg, opt))
+    solve = [g.time for _, g in table.items()]
+    out = {
+        "n_cars": n,
+        "topologies": 1 << cfg.n_links,
+        "certified": len(table),
+        "dropped": {str(k): v for k, v in table.dropped.items()},
+        "design_s": wall,
+        "per_topology_s": wall / (1 << cfg.n_links),
+        "median_solve_s": statistics.median(solve) if solve else float("nan"),
+        "max_solve_s": max(solve) if solve else float("nan"),
+        "parent_rss_mb": _peak_rss_mb(),
+        "worker_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+        "processes": processes,
+    }
+    print(json.dumps(out))
+
+
+def _table(n: int, processes: int):
+    from coalenv import DesignOptions, PlatoonConfig
+    from coalenv.gains import design_gains
+
+    return design_gains(PlatoonConfig(n_cars=n), DesignOptions(processes=processes))
+
+
+def _decision_times(table, repeats: int, calls: int, seed: int) -> dict[str, float]:
+    import gymnasium as gym
+
+    from coalenv.switching import MAX_BOX_STATES, SwitchingRule
+
+    env = gym.make("coalenv/Platoon-v0", config=table.config, gain_table=table)
+    layout = env.unwrapped.observation_layout
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    obs_states = []
+    for _ in range(8):  # what the agents know along a random run, decoded from the observation
+        f = layout.decode(obs[None, :])
+        obs_states.append((f["xhat"][0], f["u"][0], float(f["rho"][0]), int(f["topology"][0])))
+        obs, *_ = env.step(int(rng.choice(table.masks)))
+    out = {}
+    methods = ["ellipsoid"] + (["box"] if table.config.n_x <= MAX_BOX_STATES else [])
+    for method in methods:
+        rule = SwitchingRule(table, method)
+        blocks = []
+        for r in range(repeats):
+            t0 = time.perf_counter()
+            for i in range(calls):
+                xhat, u, rho, cur = obs_states[(i + r) % len(obs_states)]
+                rule.choose(xhat, u, rho, cur)
+            blocks.append((time.perf_counter() - t0) / calls)
+        out[method] = statistics.median(blocks)
+    return out
+
+
+def _env_steps_per_s(table, steps: int, repeats: int, seed: int) -> float:
+    import gymnasium as gym
+
+    env = gym.make("coalenv/Platoon-v0", config=table.config, gain_table=table)
+    rng = np.random.default_rng(seed)
+    acts = rng.choice(np.array(table.masks), size=steps)
+    rates = []
+    for r in range(repeats):
+        env.reset(seed=seed + r)
+        t0 = time.perf_counter()
+        for a in acts:
+            _, _, term, trunc, _ = env.step(int(a))
+            if term or trunc:
+                env.reset()
+        rates.append(steps / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def _ppo_fps(table, timesteps: int, seed: int) -> float | str:
+    try:
+        import torch
+        from stable_baselines3 import PPO
+    except ImportError:
+        return "RL extra not installed"
+    from .common import RunConfig
+    from .train import load_hyperparams, make_train_env
+
+    torch.set_num_threads(1)
+    run = RunConfig(platoon=table.config)
+    hp = load_hyperparams("ppo", run.env_id)
+    n_envs = int(hp.pop("n_envs", 8))
+    policy = hp.pop("policy", "MlpPolicy")
+    venv = make_train_env(run, n_envs, seed)
+    model = PPO(policy, venv, seed=seed, device="cpu", verbose=0, **hp)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=timesteps)
+    fps = model.num_timesteps / (time.perf_counter() - t0)
+    venv.close()
+    return fps
+
+
+def run_bench(
+    sizes: list[int],
+    design_sizes: list[int],
+    out: Path,
+    processes: int = 2,
+    repeats: int = 3,
+    ppo_steps: int = 8192,
+    env_steps: int = 2000,
+    cache_dir: Path | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Measure every column for every N; write ``scaling.md``/``.json``/``.png`` to ``out``."""
+    for n in sizes + design_sizes:
+        if not 2 <= n <= 10:
+            raise ValueError(f"sizes: expected N in [2, 10] but found {n}")
+    missing = sorted(set(design_sizes) - set(sizes))
+    if missing:
+        raise ValueError(f"design sizes {missing} are not among the sizes {sizes}")
+    for k in THREAD_VARS:
+        os.environ[k] = "1"  # takes effect for this process' later imports and every child
+    cache_dir = Path(cache_dir or Path("benchmarks") / "runs" / "cache")
+    os.environ["COALENV_CACHE_DIR"] = str(cache_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for n in sizes:
+        row: dict[str, Any] = {"n_cars": n, "topologies": 1 << (n - 1)}
+        if n in design_sizes:
+            if progress:
+                print(f"N={n}: designing {1 << (n - 1)} topologies from scratch ...", flush=True)
+            row["design"] = _design_in_subprocess(n, processes, cache_dir)
+        if progress:
+            print(f"N={n}: decisions, env and PPO ...", flush=True)
+        table = _table(n, processes)
+        row["certified"] = len(table)
+        row["decision_s"] = _decision_times(table, repeats, calls=200 if n <= 6 else 50, seed=n)
+        row["env_steps_per_s"] = _env_steps_per_s(table, env_steps, repeats, seed=n)
+        row["ppo_fps"] = _ppo_fps(table, ppo_steps, seed=n) if ppo_steps > 0 else "skipped"
+        rows.append(row)
+        if progress:
+            print("  " + _row_text(row), flush=True)
+    meta = {
+        "command": "coalenv bench " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["bench"] else "coalenv bench",
+        "date": time.strftime("%Y-%m-%d"),
+        "cpus": os.cpu_count(),
+        "processes": processes,
+        "repeats": repeats,
+        "ppo_steps": ppo_steps,
+    }
+    result = {"meta": meta, "rows": rows}
+    (out / "scaling.json").write_text(json.dumps(result, indent=1) + "\n")
+    (out / "scaling.md").write_text(scaling_markdown(result))
+    try:
+        plot_scaling(result, out / "scaling.png")
+    except ImportError:
+        print("matplotlib is missing: no scaling.png")
+    return result
+
+
+def _fmt(v: Any, spec: str) -> str:
+    return format(v, spec) if isinstance(v, (int, float)) else str(v)
+
+
+def _row_text(row: dict[str, Any]) -> str:
+    d = row.get("design")
+    parts = [f"N={row['n_cars']}"]
+    if d:
+        parts.append(f"design {d['design_s']:.1f} s ({d['per_topology_s']:.2f} s/topology)")
+    parts += [f"decision {k} {v * 1e3:.3f} ms" for k, v in row["decision_s"].items()]
+    parts.append(f"env {row['env_steps_per_s']:.0f} steps/s")
+    parts.append(f"PPO {_fmt(row['ppo_fps'], '.0f')} fps")
+    return ", ".join(parts)
+
+
+def scaling_markdown(result: dict[str, Any]) -> str:
+    m = result["meta"]
+    lines = [
+        "# Scaling in N (`coalenv bench`)",
+        "",
+        f"Measured {m['date']} on {m['cpus']} cores with `{m['command']}`: the chain graph, "
+        f"design from scratch with {m['processes']} worker processes (one thread each), medians of "
+        f"{m['repeats']} repeats for decisions and env steps, one BLAS/torch thread.",
+        "",
+        "| N | topologies | certified | design total [s] | per topology [s] | median solve [s] | "
+        "peak RSS parent / worker [MB] | decision box [ms] | decision ellipsoid [ms] | env steps/s | PPO fps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        d = r.get("design")
+        dec = r["decision_s"]
+        cells = [
+            str(r["n_cars"]),
+            str(r["topologies"]),
+            str(r["certified"]),
+            f"{d['design_s']:.1f}" if d else "-",
+            f"{d['per_topology_s']:.3f}" if d else "-",
+            f"{d['median_solve_s']:.3f}" if d else "-",
+            f"{d['parent_rss_mb']:.0f} / {d['worker_rss_mb']:.0f}" if d else "-",
+            f"{dec['box'] * 1e3:.3f}" if "box" in dec else "- (N > 6)",
+            f"{dec['ellipsoid'] * 1e3:.3f}",
+            f"{r['env_steps_per_s']:.0f}",
+            _fmt(r["ppo_fps"], ".0f"),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    drops = [(r["n_cars"], k, v) for r in result["rows"] if r.get("design") for k, v in r["design"]["dropped"].items()]
+    lines.append("")
+    if drops:
+        lines.append("Dropped topologies (reason kept, never used):")
+        lines += [f"- N={n}, mask {k}: {v}" for n, k, v in drops]
+    else:
+        lines.append("No topology was dropped.")
+    return "\n".join(lines) + "\n"
+
+
+def plot_scaling(result: dict[str, Any], path: Path) -> Path:
+    from coalenv.plotting import _pyplot
+
+    plt = _pyplot()
+    rows = result["rows"]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    dn = [r["n_cars"] for r in rows if r.get("design")]
+    if dn:
+        ax = axes[0]
+        ax.semilogy(dn, [r["design"]["design_s"] for r in rows if r.get("design")], "o-", label="total")
+        ax.semilogy(dn, [r["design"]["per_topology_s"] for r in rows if r.get("design")], "s--", label="per topology")
+        ax.set(title="design from scratch", xlabel="N", ylabel="s")
+        ax.legend()
+    ax = axes[1]
+    for method, marker in (("box", "o-"), ("ellipsoid", "s-")):
+        pts = [(r["n_cars"], r["decision_s"][method] * 1e3) for r in rows if method in r["decision_s"]]
+        if pts:
+            ax.semilogy(*zip(*pts), marker, label=method)
+    ax.set(title="one decision (all topologies)", xlabel="N", ylabel="ms")
+    ax.legend()
+    ns = [r["n_cars"] for r in rows]
+    axes[2].plot(ns, [r["env_steps_per_s"] for r in rows], "o-")
+    axes[2].set(title="Platoon-v0 steps/s", xlabel="N")
+    pp = [(r["n_cars"], r["ppo_fps"]) for r in rows if isinstance(r["ppo_fps"], (int, float))]
+    if pp:
+        axes[3].plot(*zip(*pp), "o-")
+    axes[3].set(title="PPO training fps", xlabel="N")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main_child(argv: list[str]) -> int:
+    n = int(argv[argv.index("--_design") + 1])
+    processes = int(argv[argv.index("--processes") + 1]) if "--processes" in argv else 2
+    _design_child(n, processes)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main_child(sys.argv[1:]))
