@@ -1,0 +1,93 @@
+"""Envs, policies and evaluation for N = 2..10 and other link graphs."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import coalenv
+from baselines import LMISwitcher, LookaheadOracle
+from coalenv import PlatoonConfig
+from coalenv.experiment import lmi_chooser, run_closed_loop
+
+CASES = {
+    "N2": PlatoonConfig(n_cars=2),
+    "N4-chain+car1": PlatoonConfig(n_cars=4, links=[(1, 2), (2, 3), (3, 4), (1, 3), (1, 4)]),
+    "N7-isolated": PlatoonConfig(n_cars=7, links=[(1, 2), (3, 4)]),  # cars 5..7 talk to nobody
+    "N10-sparse": PlatoonConfig(n_cars=10, links=[(1, 2), (5, 6), (9, 10)]),
+}
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def case(request, tmp_path_factory):
+    import os
+
+    os.environ["COALENV_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
+    cfg = CASES[request.param]
+    return cfg, coalenv.design_gains(cfg)
+
+
+def test_env_checks_and_spaces(case):
+    from gymnasium.utils.env_checker import check_env
+
+    cfg, table = case
+    env = gym.make("coalenv/Platoon-v0", config=cfg, gain_table=table)
+    assert env.action_space.n == 1 << cfg.n_links
+    layout = env.unwrapped.observation_layout
+    assert layout.size == env.observation_space.shape[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_lmi_switcher_through_the_env_equals_the_closed_loop(case):
+    """The env + policy path and the experiment path agree at any N (the method is auto)."""
+    cfg, table = case
+    env = gym.make("coalenv/Platoon-v0", config=cfg, gain_table=table, horizon_s=6.0)
+    pol = LMISwitcher.from_env(env)
+    assert pol.rule.method == ("box" if cfg.n_cars <= 6 else "ellipsoid")
+    obs, _ = env.reset(seed=4)
+    x0 = env.unwrapped._xi[: cfg.n_x].copy()
+    xhat0 = x0 + env.unwrapped._xi[cfg.n_x + cfg.n_u :]
+    seq, jx = [], 0.0
+    done = False
+    while not done:
+        a, _ = pol.predict(obs)
+        obs, _, te, tr, info = env.step(a)
+        seq.append(int(a))
+        jx += info["cost"]["J_x"]
+        done = te or tr
+    ref = run_closed_loop(table, lmi_chooser(table), x0, xhat0, env.unwrapped.horizon_steps)
+    assert seq == ref.topologies
+    assert jx == pytest.approx(ref.J_x, rel=1e-9)
+
+
+def test_vector_and_parallel_envs(case):
+    from pettingzoo.test import parallel_api_test
+
+    cfg, table = case
+    venv = gym.make_vec(
+        "coalenv/Platoon-v0", num_envs=3, vectorization_mode="vector_entry_point", config=cfg, gain_table=table
+    )
+    obs, _ = venv.reset(seed=0)
+    assert obs.shape == (3, venv.single_observation_space.shape[0])
+    single = gym.make("coalenv/Platoon-v0", config=cfg, gain_table=table)
+    np.testing.assert_array_equal(single.reset(seed=1)[0], obs[1])
+    acts = np.array([0, 1, (1 << cfg.n_links) - 1])
+    o2, r2, *_ = venv.step(acts)
+    o1, r1, *_ = single.step(1)
+    np.testing.assert_allclose(o2[1], o1, rtol=1e-12, atol=1e-13)
+    assert r2[1] == pytest.approx(r1, rel=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the API test passes unknown reset options on purpose
+        parallel_api_test(coalenv.parallel_env(config=cfg, gain_table=table), num_cycles=4)
+
+
+def test_oracle_at_other_sizes(case):
+    cfg, table = case
+    env = gym.make("coalenv/Platoon-v0", config=cfg, gain_table=table, observe="true", horizon_s=4.0)
+    oracle = LookaheadOracle.from_env(env)
+    obs, _ = env.reset(seed=2)
+    a, _ = oracle.predict(obs)
+    assert int(a) in table.masks
