@@ -97,20 +97,52 @@ def _table(n: int, processes: int):
     return design_gains(PlatoonConfig(n_cars=n), DesignOptions(processes=processes))
 
 
-def _decision_times(table, repeats: int, calls: int, seed: int) -> dict[str, float]:
+def synthetic_table(n: int, seed: int):
+    """A table of the N-car chain with random positive definite certificates (timing only).
+
+    Every one of the ``2^(N-1)`` topologies gets ``P = A Aᵀ / 7N + I`` of the real
+    shape; nothing else is filled in.  The switching rule's cost depends on the
+    shapes and the number of topologies, not on the values (apart from the
+    Newton iteration count of the ellipsoid method, 4-5 on real tables).
+    """
+    from coalenv import DesignOptions, PlatoonConfig
+    from coalenv.design import TopologyGains
+    from coalenv.gains import GainTable
+
+    cfg = PlatoonConfig(n_cars=n)
+    rng = np.random.default_rng(seed)
+    nxi = 7 * n
+    z = np.zeros((1, 1))
+    gains = {}
+    for m in range(1 << cfg.n_links):
+        a = rng.normal(size=(nxi, nxi))
+        gains[m] = TopologyGains(m, z, z, z, a @ a.T / nxi + np.eye(nxi), z, 0.5, 0.1)
+    return GainTable(cfg, DesignOptions(), gains, source="synthetic")
+
+
+def _states(table, seed: int) -> list[tuple]:
+    """What the agents know along a random run, decoded from the env's observation."""
     import gymnasium as gym
 
-    from coalenv.switching import MAX_BOX_STATES, SwitchingRule
-
+    rng = np.random.default_rng(seed)
+    if table.source == "synthetic":  # no gains to run an env with: random states of the observation's scale
+        cfg = table.config
+        return [(rng.normal(scale=3, size=cfg.n_x), rng.normal(scale=5, size=cfg.n_u), 10.0, 0) for _ in range(8)]
     env = gym.make("coalenv/Platoon-v0", config=table.config, gain_table=table)
     layout = env.unwrapped.observation_layout
-    rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
-    obs_states = []
-    for _ in range(8):  # what the agents know along a random run, decoded from the observation
+    out = []
+    for _ in range(8):
         f = layout.decode(obs[None, :])
-        obs_states.append((f["xhat"][0], f["u"][0], float(f["rho"][0]), int(f["topology"][0])))
+        out.append((f["xhat"][0], f["u"][0], float(f["rho"][0]), int(f["topology"][0])))
         obs, *_ = env.step(int(rng.choice(table.masks)))
+    return out
+
+
+def _decision_times(table, repeats: int, calls: int, seed: int) -> dict[str, float]:
+    from coalenv.switching import MAX_BOX_STATES, SwitchingRule
+
+    obs_states = _states(table, seed)
     out = {}
     methods = ["ellipsoid"] + (["box"] if table.config.n_x <= MAX_BOX_STATES else [])
     for method in methods:
@@ -177,12 +209,20 @@ def run_bench(
     env_steps: int = 2000,
     cache_dir: Path | None = None,
     progress: bool = True,
+    synthetic_sizes: list[int] | None = None,
 ) -> dict[str, Any]:
-    """Measure every column for every N; write ``scaling.md``/``.json``/``.png`` to ``out``."""
-    for n in sizes + design_sizes:
+    """Measure every column for every N; write ``scaling.md``/``.json``/``.png`` to ``out``.
+
+    ``synthetic_sizes`` (a subset of ``sizes``) get only the decision column,
+    timed on `synthetic_table` certificates, for sizes too slow to design here.
+    """
+    synthetic_sizes = list(synthetic_sizes or [])
+    if set(synthetic_sizes) & set(design_sizes):
+        raise ValueError("a size cannot be both designed and synthetic")
+    for n in sizes + design_sizes + synthetic_sizes:
         if not 2 <= n <= 10:
             raise ValueError(f"sizes: expected N in [2, 10] but found {n}")
-    missing = sorted(set(design_sizes) - set(sizes))
+    missing = sorted((set(design_sizes) | set(synthetic_sizes)) - set(sizes))
     if missing:
         raise ValueError(f"design sizes {missing} are not among the sizes {sizes}")
     for k in THREAD_VARS:
@@ -197,6 +237,17 @@ def run_bench(
             if progress:
                 print(f"N={n}: designing {1 << (n - 1)} topologies from scratch ...", flush=True)
             row["design"] = _design_in_subprocess(n, processes, cache_dir)
+        if n in synthetic_sizes:
+            if progress:
+                print(f"N={n}: decisions on synthetic certificates ...", flush=True)
+            row["certified"] = "synthetic"
+            row["decision_s"] = _decision_times(synthetic_table(n, seed=n), repeats, calls=20, seed=n)
+            row["env_steps_per_s"] = "-"
+            row["ppo_fps"] = "-"
+            rows.append(row)
+            if progress:
+                print("  " + _row_text(row), flush=True)
+            continue
         if progress:
             print(f"N={n}: decisions, env and PPO ...", flush=True)
         table = _table(n, processes)
@@ -235,7 +286,7 @@ def _row_text(row: dict[str, Any]) -> str:
     if d:
         parts.append(f"design {d['design_s']:.1f} s ({d['per_topology_s']:.2f} s/topology)")
     parts += [f"decision {k} {v * 1e3:.3f} ms" for k, v in row["decision_s"].items()]
-    parts.append(f"env {row['env_steps_per_s']:.0f} steps/s")
+    parts.append(f"env {_fmt(row['env_steps_per_s'], '.0f')} steps/s")
     parts.append(f"PPO {_fmt(row['ppo_fps'], '.0f')} fps")
     return ", ".join(parts)
 
@@ -266,7 +317,7 @@ def scaling_markdown(result: dict[str, Any]) -> str:
             f"{d['parent_rss_mb']:.0f} / {d['worker_rss_mb']:.0f}" if d else "-",
             f"{dec['box'] * 1e3:.3f}" if "box" in dec else "- (N > 6)",
             f"{dec['ellipsoid'] * 1e3:.3f}",
-            f"{r['env_steps_per_s']:.0f}",
+            _fmt(r["env_steps_per_s"], ".0f"),
             _fmt(r["ppo_fps"], ".0f"),
         ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -277,6 +328,14 @@ def scaling_markdown(result: dict[str, Any]) -> str:
         lines += [f"- N={n}, mask {k}: {v}" for n, k, v in drops]
     else:
         lines.append("No topology was dropped.")
+    if any(r["certified"] == "synthetic" for r in result["rows"]):
+        lines += [
+            "",
+            "Rows marked `synthetic` were not designed here (too slow for this run): their decision time is "
+            "measured on random positive definite certificates of the real shapes, one per topology "
+            "(`agents.bench.synthetic_table`); the rule's cost depends on the shapes and the number of "
+            "topologies, not on the values.",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -300,8 +359,9 @@ def plot_scaling(result: dict[str, Any], path: Path) -> Path:
             ax.semilogy(*zip(*pts), marker, label=method)
     ax.set(title="one decision (all topologies)", xlabel="N", ylabel="ms")
     ax.legend()
-    ns = [r["n_cars"] for r in rows]
-    axes[2].plot(ns, [r["env_steps_per_s"] for r in rows], "o-")
+    es = [(r["n_cars"], r["env_steps_per_s"]) for r in rows if isinstance(r["env_steps_per_s"], (int, float))]
+    if es:
+        axes[2].plot(*zip(*es), "o-")
     axes[2].set(title="Platoon-v0 steps/s", xlabel="N")
     pp = [(r["n_cars"], r["ppo_fps"]) for r in rows if isinstance(r["ppo_fps"], (int, float))]
     if pp:

@@ -128,6 +128,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         ppo_steps=args.ppo_steps,
         env_steps=args.env_steps,
         cache_dir=Path(args.cache_dir) if args.cache_dir else None,
+        synthetic_sizes=args.synthetic_sizes,
     )
     print(f"wrote {Path(args.out) / 'scaling.md'} (and .json, .png)")
     if args.json:
@@ -145,6 +146,12 @@ def add_bench_command(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--sizes", type=_int_list, default=[2, 3, 4, 5, 6, 7, 8], help="platoon sizes N (2..10)")
     b.add_argument("--design-sizes", type=_int_list, help="sizes to design from scratch (default: --sizes)")
     b.add_argument("--design-max-n", type=int, default=8, help="skip the from-scratch design above this N (default 8)")
+    b.add_argument(
+        "--synthetic-sizes",
+        type=_int_list,
+        default=[],
+        help="sizes timed only for decisions, on random certificates of the real shapes (e.g. 10)",
+    )
     b.add_argument("--processes", type=int, default=2, help="design worker processes (default 2)")
     b.add_argument("--repeats", type=int, default=3)
     b.add_argument("--ppo-steps", type=int, default=8192, help="PPO steps per N (0 = skip)")

@@ -61,6 +61,9 @@ class EnvOptions:
     """Cost charged (before scaling) on the step that diverges."""
     info_certificate: bool = False
     """Add r_Λ of every topology and whether the choice keeps the certificate to info."""
+    worst_case: str = "auto"
+    """How ``r_Λ`` (info, the shield) takes the worst case: ``"box"`` (the paper's, N <= 6),
+    ``"ellipsoid"`` (exact and tighter) or ``"auto"`` (box up to N = 6)."""
 
     def __post_init__(self) -> None:
         def choice(name: str, valid: tuple[str, ...]) -> None:
@@ -72,6 +75,9 @@ class EnvOptions:
         choice("initial", INITIAL)
         choice("leader", LEADER_PROFILES)
         choice("integrator", ("auto", "steps"))
+        from .switching import WORST_CASE_METHODS
+
+        choice("worst_case", WORST_CASE_METHODS)
         for name in ("horizon_s", "reward_scale", "leader_period_s", "diverge_bound", "diverge_penalty"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -269,6 +275,9 @@ class PlatoonEnv(gym.Env):
         if not isinstance(self.config, PlatoonConfig):
             raise TypeError(f"config: expected a PlatoonConfig but found {type(self.config).__name__}")
         self.options = make_options(options, kwargs)
+        from .switching import resolve_method
+
+        resolve_method(self.options.worst_case, self.config.n_x)  # box beyond N = 6: an error that says why
         table = gain_table if gain_table is not None else design_gains(self.config)
         if gain_table is not None and gain_table.fingerprint != design_fingerprint(self.config, table):
             raise ValueError("gain_table: made for another config (fingerprints differ)")
@@ -520,7 +529,7 @@ class PlatoonEnv(gym.Env):
         from .switching import SwitchingRule
 
         if self._rule is None:
-            self._rule = SwitchingRule(self.gain_table)
+            self._rule = SwitchingRule(self.gain_table, self.options.worst_case)
         st = self.state
         r = np.full(self.n_topologies, np.inf)
         r[self._rule.masks] = self._rule.costs(st["xhat"], st["u"], st["rho"])

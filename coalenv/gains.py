@@ -181,7 +181,7 @@ class GainTable:
             f"{len(self.gains)}/{n_topologies(cfg)} topologies certified "
             f"(fingerprint {self.fingerprint}, source {self.source})",
             f"{'mask':>5} {'name':>6} {'links':>5} {'status (ctrl/obs/ana)':<34} "
-            f"{'m_ctrl':>9} {'m_obs':>9} {'m_ana':>9} {'1-rad':>9} {'beta':>9} {'sigma':>10} {'time':>6}",
+            f"{'m_ctrl':>9} {'m_obs':>9} {'m_ana':>9} {'1-rad':>9} {'beta':>9} {'sigma':>10} {'time':>6} {'src':>5}",
         ]
         for mask in range(n_topologies(cfg)):
             name = paper_name(mask, cfg)
@@ -192,12 +192,23 @@ class GainTable:
                 lines.append(
                     f"{mask:>5} {name:>6} {n_links_on(mask):>5} {st:<34} "
                     f"{m['controller']:>9.2e} {m['observer']:>9.2e} {m['analysis']:>9.2e} "
-                    f"{m['radius']:>9.2e} {g.beta:>9.6f} {g.sigma:>10.3e} {g.time:>5.2f}s"
+                    f"{m['radius']:>9.2e} {g.beta:>9.6f} {g.sigma:>10.3e} {g.time:>5.2f}s {_source_tag(g):>5}"
                 )
             else:
                 lines.append(f"{mask:>5} {name:>6} {n_links_on(mask):>5} DROPPED: {self.dropped.get(mask, '?')}")
         lines.append(f"total design time {self.design_time:.2f} s")
+        lines.append(
+            "src: per problem (controller, observer, analysis) s = solved, c = from the design cache; "
+            "=M: shares the design of mask M (same coalitions)"
+        )
         return "\n".join(lines)
+
+
+def _source_tag(g: TopologyGains) -> str:
+    vals = [g.sources.get(k, "?") for k in ("controller", "observer", "analysis")]
+    if vals[0].startswith("shared:"):
+        return "=" + vals[0].split(":", 1)[1]
+    return "".join(v[0] for v in vals)
 
 
 # ------------------------------------------------------------------- cache

@@ -91,3 +91,17 @@ def test_oracle_at_other_sizes(case):
     obs, _ = env.reset(seed=2)
     a, _ = oracle.predict(obs)
     assert int(a) in table.masks
+
+
+def test_env_worst_case_option(paper_table):
+    env = gym.make("coalenv/Platoon-v0", info_certificate=True, worst_case="ellipsoid")
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(7)
+    box = gym.make("coalenv/Platoon-v0", info_certificate=True)
+    box.reset(seed=0)
+    _, _, _, _, info_b = box.step(7)
+    assert np.all(info["r"] <= info_b["r"] * (1 + 1e-12))  # the ellipsoid bound is the tighter one
+    with pytest.raises(ValueError, match="worst_case='ellipsoid'"):
+        gym.make("coalenv/Platoon-v0", config=CASES["N7-isolated"], worst_case="box")
+    with pytest.raises(Exception, match="worst_case: expected one of"):
+        gym.make("coalenv/Platoon-v0", worst_case="cube")
