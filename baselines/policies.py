@@ -101,8 +101,11 @@ class LMISwitcher(_Policy):
         self.rule = SwitchingRule(table, worst_case)
 
     @classmethod
-    def from_env(cls, env: Any, worst_case: str = "auto") -> LMISwitcher:
+    def from_env(cls, env: Any, worst_case: str | None = None) -> LMISwitcher:
+        """The switcher for ``env``; ``worst_case`` defaults to the env's own option."""
         table, layout, fmt = cls._env_parts(env)
+        if worst_case is None:
+            worst_case = getattr(getattr(getattr(env, "unwrapped", env), "options", None), "worst_case", "auto")
         return cls(table, layout, fmt, worst_case)
 
     def _decide(self, f: dict[str, np.ndarray], i: int) -> int:

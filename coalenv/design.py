@@ -254,26 +254,32 @@ def observer_margin(config: PlatoonConfig, mask: int, gain_l: np.ndarray, beta: 
     ``g = A_cᵀ𝐏w`` (Schur complement); the slack ``σ - Σ σ_c`` is shared
     equally and every block LMI is then checked at every vertex by its
     eigenvalues.  Passing proves the joint LMI (the blocks' quadratic forms
-    add up to it).  A negative ``σ`` slack or an indefinite ``S`` gives a
-    negative margin.
+    add up to it), up to the tolerance per block.  Since each ``σ_c`` is set
+    to what its block needs, the margin is about 0 when the LMI holds: it is
+    a sign test (accepted down to ``-OBSERVER_TOL``), not a measure of
+    strictness.
     """
     blocks = observer_blocks(config, mask)
+    covered = np.zeros(gain_l.shape, dtype=bool)
+    for b in blocks:
+        covered[np.ix_(b.rows, b.outs)] = True
+    if np.any(gain_l[~covered] != 0.0):
+        raise ValueError("observer_margin: L has entries outside M_Λ (check the structure first)")
     need = []
     for b in blocks:
+        if not b.has_disturbance:
+            need.append(0.0)  # its 2-block LMI is checked by eigenvalues below
+            continue
         ac = b.a_lam - gain_l[np.ix_(b.rows, b.outs)] @ b.c
         s_mat = beta * b.pbold - ac.T @ b.pbold @ ac
-        s_min = _rel_min_eig(s_mat)
-        if s_min <= 0.0:
-            return min(s_min, -1.0)
-        if not b.has_disturbance:
-            need.append(0.0)
-            continue
+        # the least σ_c only chooses how σ is shared; the eigenvalue check below is the proof,
+        # so a (nearly) singular S is lifted just enough to be solvable
+        lift = max(0.0, -float(np.linalg.eigvalsh(s_mat)[0])) + 1e-12 * max(1.0, float(np.abs(s_mat).max()))
+        s_reg = s_mat + lift * np.eye(s_mat.shape[0])
         g = b.e_omega @ b.pbold @ ac  # rows gᵀ = wᵀ𝐏A_c
         quad = np.einsum("vi,ij,vj->v", b.e_omega, b.pbold, b.e_omega)
-        need.append(float(np.max(quad + np.einsum("vi,iv->v", g, np.linalg.solve(s_mat, g.T)))))
+        need.append(float(np.max(quad + np.einsum("vi,iv->v", g, np.linalg.solve(s_reg, g.T)))))
     slack = sigma - sum(need)
-    if slack < 0.0:
-        return slack / max(1.0, sigma)
     n_dist = sum(b.has_disturbance for b in blocks) or 1
     margin = np.inf
     for b, nd in zip(blocks, need):
@@ -500,9 +506,16 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains, structured_p: bool 
 
 # ------------------------------------------------------------ cache keys
 def _solver_fingerprint(stage: str) -> dict:
+    import clarabel
+
     from .lmi import DEFAULT_SETTINGS, FALLBACK_SETTINGS
 
-    return {"default": DEFAULT_SETTINGS, "stage": stage_settings(stage), "fallbacks": list(FALLBACK_SETTINGS)}
+    return {
+        "default": DEFAULT_SETTINGS,
+        "stage": stage_settings(stage),
+        "fallbacks": list(FALLBACK_SETTINGS),
+        "clarabel": getattr(clarabel, "__version__", "?"),
+    }
 
 
 def controller_key(config: PlatoonConfig, mask: int, options: DesignOptions) -> str:
@@ -512,7 +525,15 @@ def controller_key(config: PlatoonConfig, mask: int, options: DesignOptions) -> 
     p = plant(config)
     mk = topology_masks(mask, config)
     az, bz = _controller_matrices(p)
-    opts = [options.scale, options.controller_margin, options.tol, options.max_iter]
+    # the retry policy decides which solution is kept, so it is part of the key
+    opts = [
+        options.scale,
+        options.controller_margin,
+        options.tol,
+        options.max_iter,
+        CONTROLLER_RETRY_FACTOR,
+        CONTROLLER_TOL,
+    ]
     return digest("controller", DESIGN_VERSION, az, bz, _q_diag(config, False), mk["W"], mk["Y"], opts,
                   _solver_fingerprint("controller"))  # fmt: skip
 
@@ -653,7 +674,7 @@ def partition_groups(config: PlatoonConfig, topologies: Iterable[int]) -> dict[i
     the whole group.  Representatives are the smallest masks.
     """
     groups: dict[tuple[int, ...], list[int]] = {}
-    for m in topologies:
+    for m in sorted(int(t) for t in topologies):
         groups.setdefault(tuple(coalition_labels(m, config).tolist()), []).append(int(m))
     return {ms[0]: ms for ms in groups.values()}
 
@@ -722,7 +743,13 @@ def design_all(
             elif m == rep:
                 gains[m] = res
             else:
-                gains[m] = dataclasses.replace(res, mask=m, sources={k: f"shared:{rep}" for k in res.sources})
+                gains[m] = dataclasses.replace(
+                    res,
+                    mask=m,
+                    status=dict(res.status),
+                    margins=dict(res.margins),
+                    sources={k: f"shared:{rep}" for k in res.sources},
+                )
     return dict(sorted(gains.items())), dict(sorted(dropped.items()))
 
 

@@ -151,7 +151,7 @@ class SwitchingRule:
         return c + total.reshape(k, -1).max(axis=1)
 
     def _worst_case_ellipsoid(self, xhat, u, rho) -> tuple[np.ndarray, np.ndarray]:
-        """``(upper, lower)``: the dual value at the Newton iterate and the primal value at its point.
+        """``(upper, lower)``: the dual value at the Newton iterate and the primal value at a feasible point.
 
         Both bound the exact maximum (``lower ≤ max ≤ upper``); their gap is
         at round-off when the iteration has converged.
@@ -160,6 +160,8 @@ class SwitchingRule:
         if not np.all(np.isfinite(r)) or np.any(r < 0):
             raise ValueError(f"rho: expected finite values >= 0 but found {rho!r}")
         k = len(self.masks)
+        if r.shape not in ((), (k,)):
+            raise ValueError(f"rho: expected a scalar or one value per topology, shape ({k},), but found {r.shape}")
         r = np.broadcast_to(r, (k,))
         w = np.concatenate([xhat, u])
         c = np.einsum("i,kij,j->k", w, self._p11, w)
@@ -188,6 +190,9 @@ class SwitchingRule:
         y = b / d
         ny = np.linalg.norm(y, axis=1)
         y = y / np.where(ny > 1.0, ny, 1.0)[:, None]  # feasible point
+        # (near-)hard case: ‖y‖ < 1 at t ≈ μ_max; the rest of the ball goes along the top eigenvector
+        rest = np.sqrt(np.maximum(0.0, 1.0 - (y * y).sum(axis=1)))
+        y[:, 0] += np.where(b[:, 0] >= 0.0, 1.0, -1.0) * rest
         lower = c + 2.0 * (b * y).sum(axis=1) + (mu * y * y).sum(axis=1)
         upper = np.where(live, upper, c)
         lower = np.where(live, lower, c)

@@ -179,3 +179,28 @@ def test_long_platoons_design_with_a_sparse_graph(n_cars):
     assert sorted(table.masks) == [0, 1, 2, 3] and not table.dropped
     for _, g in table.items():
         assert g.P.shape == (7 * n_cars, 7 * n_cars) and g.margins["analysis"] > 0
+
+
+def test_observer_check_tolerates_a_nearly_singular_all_links_block(paper_table):
+    """All links on: β is pushed to where β𝐏 - AᵀPA is singular; round-off there must not fail the check."""
+    import scipy.linalg as sl
+
+    cfg = paper_table.config
+    full = n_topologies(cfg) - 1
+    g = paper_table[full]
+    od = observer_data(cfg, full)
+    ac = od.a_lam - g.L @ plant(cfg).C
+    beta_crit = float(sl.eigh(ac.T @ od.pbold @ ac, od.pbold, eigvals_only=True)[-1])
+    for beta, ok in ((beta_crit - 1e-11, True), (beta_crit - 1e-3, False)):
+        ms = _observer_lmi(od.pbold, od.a_lam, od.pbold @ g.L, plant(cfg).C, od.e_omega, beta, g.sigma)
+        joint = min(_rel_min_eig(m) for m in ms)
+        block = observer_margin(cfg, full, g.L, beta, g.sigma)
+        assert (joint >= -OBSERVER_TOL) == ok and (block >= -OBSERVER_TOL) == ok, (beta, joint, block)
+
+
+def test_observer_margin_refuses_gains_outside_the_structure(paper_table):
+    g = paper_table[0]
+    bad = g.L.copy()
+    bad[0, 2] = 1.0  # car 1's state from car 2's output: not in M_Λ when they are apart
+    with pytest.raises(ValueError, match="outside M_Λ"):
+        observer_margin(paper_table.config, 0, bad, g.beta, g.sigma)

@@ -116,3 +116,24 @@ def test_ellipsoid_scales_to_ten_cars(rng):
         assert _values(table[m].P, xhat, u, d).max() <= wc[k] * (1 + 1e-12)
     upper, lower = rule._worst_case_ellipsoid(xhat, u, rho)
     assert np.all((upper - lower) <= 1e-10 * upper)
+
+
+def test_primal_point_meets_the_dual_in_the_hard_case(rng):
+    cfg = PlatoonConfig(n_cars=2, observer_p_block=PBLOCK)
+    rule = SwitchingRule(_fake_table(cfg, rng), "ellipsoid")
+    for xhat, u in [(np.zeros(6), np.zeros(2)), (np.full(6, 1e-9), np.zeros(2))]:
+        upper, lower = rule._worst_case_ellipsoid(xhat, u, 2.0)
+        assert np.all(lower <= upper * (1 + 1e-12)) and np.all(upper - lower <= 1e-9 * upper)
+    with pytest.raises(ValueError, match="one value per topology"):
+        rule.worst_case(np.zeros(6), np.zeros(2), np.ones(3))
+
+
+def test_switcher_from_env_follows_the_env_worst_case():
+    import gymnasium as gym
+
+    from baselines import LMISwitcher
+
+    env = gym.make("coalenv/Platoon-v0", worst_case="ellipsoid")
+    assert LMISwitcher.from_env(env).rule.method == "ellipsoid"
+    assert LMISwitcher.from_env(env, worst_case="box").rule.method == "box"
+    assert LMISwitcher.from_env(gym.make("coalenv/Platoon-v0")).rule.method == "box"
