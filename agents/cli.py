@@ -72,6 +72,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import run_sweep
+
+    res = run_sweep(args.spec, args.out, address=args.address, workers=args.workers, resume=args.resume)
+    return 1 if res.failed else 0
+
+
 def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("train", help="train a Stable-Baselines3 switcher (RL extra)")
     t.add_argument("--algo", required=True, help=f"one of {', '.join(ALGOS)}")
@@ -102,6 +109,14 @@ def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--json", help="write JSON here, and the CSV and markdown table beside it")
     e.add_argument("--plots", help="write the plots to this folder")
     e.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("sweep", help="a grid or random search of train-plus-evaluate trials on Ray (Ray extra)")
+    s.add_argument("--spec", required=True, help="sweep spec .yml/.json: trial defaults, grid, search (see README)")
+    s.add_argument("--out", help="sweep folder (default sweeps/NAME): trials/ID/..., results.csv/.md, plots/")
+    s.add_argument("--address", help="join this Ray cluster (HOST:PORT, ray://HOST:PORT or auto); default: start one")
+    s.add_argument("--workers", type=int, help="CPUs of the local Ray instance (default: all; not with --address)")
+    s.add_argument("--resume", action="store_true", help="continue in --out: skip the trials that finished")
+    s.set_defaults(func=cmd_sweep)
 
 
 def main(argv: list[str] | None = None) -> int:
