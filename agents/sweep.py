@@ -576,7 +576,7 @@ def run_trial(trial: Trial, attempt: int, fn: TrialFn | None = None, env: Mappin
     except ImportError:  # reported by train() with the install hint
         pass
     fn = fn or train_and_evaluate
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     tmp = Path(tempfile.mkdtemp(prefix="coalenv-trial-"))
     folder = tmp / trial.id
     folder.mkdir()
@@ -594,7 +594,7 @@ def run_trial(trial: Trial, attempt: int, fn: TrialFn | None = None, env: Mappin
                     tb = traceback.format_exc()
                     print(tb, file=sys.stderr)
                     out.update(error=f"{type(exc).__name__}: {exc}", traceback=tb)
-        out.setdefault("timings", {})["wall_s"] = time.perf_counter() - t0
+        out.setdefault("timings", {}).update(wall_s=time.perf_counter() - t0, start=started, end=time.time())
         buf = io.BytesIO()
         with tarfile.open(fileobj=buf, mode="w:gz", compresslevel=1) as tar:
             tar.add(folder, arcname=".")
@@ -786,7 +786,7 @@ def _run_on_ray(ray, pending: list[Trial], out: Path, trial_fn, env, log) -> dic
         while by_ref:
             ready, _ = ray.wait(list(by_ref), num_returns=1)
             ref = ready[0]
-            t, attempt, started = by_ref.pop(ref)
+            t, attempt, submitted = by_ref.pop(ref)
             try:
                 outcome = ray.get(ref)
             except ray.exceptions.RayError as exc:  # the worker died, or the task could not run
@@ -798,21 +798,22 @@ def _run_on_ray(ray, pending: list[Trial], out: Path, trial_fn, env, log) -> dic
             if not outcome["ok"]:
                 st["errors"].append({"attempt": attempt, "error": outcome["error"], "traceback": outcome["traceback"]})
             if not outcome["ok"] and attempt < MAX_ATTEMPTS:
-                log(f"  trial {t.id} failed (attempt {attempt} of {MAX_ATTEMPTS}), retrying: {outcome['error']}")
+                first = outcome["error"].splitlines()[0]
+                log(f"  trial {t.id} failed (attempt {attempt} of {MAX_ATTEMPTS}), retrying: {first}")
                 _write_json(out / "trials" / t.id / "result.json", _result(t, "retrying", attempt, st, outcome))
                 submit(t, attempt + 1)
                 continue
             k += 1
             status = "finished" if outcome["ok"] else "failed"
             res = _result(t, status, attempt, st, outcome)
-            res["started"], res["ended"] = started, time.time()
+            res["submitted"], res["recorded"] = submitted, time.time()
             _write_json(out / "trials" / t.id / "result.json", res)
             results[t.id] = res
             if outcome["ok"]:
                 wall = outcome["timings"].get("wall_s", 0.0)
                 log(f"[{k}/{n}] {t.id}: total cost {outcome['metrics']['total']:.1f} ({wall:.1f} s)")
             else:
-                log(f"[{k}/{n}] {t.id}: FAILED after {attempt} attempts: {outcome['error']}")
+                log(f"[{k}/{n}] {t.id}: FAILED after {attempt} attempts: {outcome['error'].splitlines()[0]}")
     except KeyboardInterrupt:
         for ref in by_ref:
             ray.cancel(ref, force=True)
@@ -832,6 +833,7 @@ def _result(t: Trial, status: str, attempts: int, st: dict, outcome: dict) -> di
         "errors": st["errors"],
         "timings": st["timings"],
         "host": outcome.get("host"),
+        "pid": outcome.get("pid"),
         "trial": t.definition(),
     }
 
