@@ -183,6 +183,8 @@ class Sweep:
     metric: str = "total"
     mode: str = "min"
     spec: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    """Remarks for the user (e.g. duplicate search samples, which are run once)."""
 
     @property
     def group_vars(self) -> list[str]:
@@ -253,11 +255,15 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
     search = _check_keys(src, ("search",), spec.get("search"), SEARCH_KEYS) if "search" in spec else None
     space: dict[str, tuple[str, list]] = {}
     samples: list[dict[str, Any]] = [{}]
+    notes: list[str] = []
     if search is not None:
         space = _check_space(src, search.get("space"), grid)
         n = _int(src, ("search", "num_samples"), search.get("num_samples", 1), 1, 100_000)
         sseed = _int(src, ("search", "seed"), search.get("seed", 0), 0)
-        samples = sample_space(space, n, sseed)
+        drawn = sample_space(space, n, sseed)
+        samples = [dict(p) for p in dict.fromkeys(tuple(p.items()) for p in drawn)]
+        if len(samples) < n:
+            notes.append(f"search: {n} samples gave {len(samples)} distinct points; each is run once")
     if "noise" in grid or "noise" in space:
         both = ("process_noise", "measurement_noise")
         if any(v in grid or v in space or v in (base.get("env") or {}) for v in both):
@@ -276,8 +282,8 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
     for sample in samples:
         for combo in combos:
             params = {**combo, **sample}
-            where = ("grid" if not sample else "search",) + tuple(f"{k}={params[k]!r}" for k in swept)
-            t = _trial(src, where, base, params)
+            values = ", ".join(f"{k}={params[k]!r}" for k in swept)
+            t = _trial(src, (f"{'search' if sample else 'grid'} trial ({values})",), base, params)
             if t.id in seen:
                 raise ConfigError(f"{src}: two trials have the same parameters {params} (trial {t.id})")
             seen[t.id] = t
@@ -288,7 +294,7 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
         if (t.algo, t.env_id) not in checked:
             checked.add((t.algo, t.env_id))
             _check_hyperparams(src, t)
-    return Sweep(name, trials, swept, list(space), metric, mode, dict(spec))
+    return Sweep(name, trials, swept, list(space), metric, mode, dict(spec), notes)
 
 
 def _check_space(src: str, space: Any, grid: Mapping[str, Any]) -> dict[str, tuple[str, list]]:
@@ -659,7 +665,14 @@ def ray_session(address: str | None = None, workers: int | None = None):
         try:
             ray.init(address=address, **kwargs)
         except ConnectionError as exc:
-            raise SweepError(f"--address {address}: cannot join the Ray cluster ({exc})") from None
+            hint = ""
+            if os.environ.get("RAY_AUTH_MODE") != "token":
+                hint = (
+                    "; if the cluster uses token authentication (`ray start` turns it on since Ray 2.59), set "
+                    "RAY_AUTH_MODE=token and the cluster's token (`ray get-auth-token` on the head node: "
+                    "RAY_AUTH_TOKEN or ~/.ray/auth_token) here"
+                )
+            raise SweepError(f"--address {address}: cannot join the Ray cluster ({exc}){hint}") from None
     else:
         if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
             raise SweepError(f"--workers: expected an integer >= 1 but found {workers!r}")
@@ -744,21 +757,23 @@ def run_sweep(
             if r is not None and r.get("status") == "finished" and r.get("id") == t.id:
                 done[t.id] = r
     pending = [t for t in sweep.trials if t.id not in done]
-    (out / "trials").mkdir(parents=True, exist_ok=True)
-    (out / "spec.yml").write_text(yaml.safe_dump(sweep.spec, sort_keys=False))
-    _write_json(
-        out / "sweep.json",
-        {"name": sweep.name, "swept": sweep.swept, "trials": [{"id": t.id, "params": t.params} for t in sweep.trials]},
-    )
-    log(
-        f"sweep {sweep.name}: {len(sweep.trials)} trials"
-        + (f", {len(done)} finished before (resume), {len(pending)} to run" if resume else "")
-        + f"; writing {out}"
-    )
+    for note in sweep.notes:
+        log(note)
     results = dict(done)
-    if pending:
-        cache = {k: os.environ[k] for k in ("COALENV_CACHE_DIR",) if k in os.environ}
-        with ray_session(address, workers) as ray:
+    with contextlib.ExitStack() as stack:
+        # Ray first: a bad address or a missing extra leaves no half-made sweep folder behind
+        ray = stack.enter_context(ray_session(address, workers)) if pending else None
+        (out / "trials").mkdir(parents=True, exist_ok=True)
+        (out / "spec.yml").write_text(yaml.safe_dump(sweep.spec, sort_keys=False))
+        planned = [{"id": t.id, "params": t.params} for t in sweep.trials]
+        _write_json(out / "sweep.json", {"name": sweep.name, "swept": sweep.swept, "trials": planned})
+        log(
+            f"sweep {sweep.name}: {len(sweep.trials)} trials"
+            + (f", {len(done)} finished before (resume), {len(pending)} to run" if resume else "")
+            + f"; writing {out}"
+        )
+        if pending:
+            cache = {k: os.environ[k] for k in ("COALENV_CACHE_DIR",) if k in os.environ}
             results.update(_run_on_ray(ray, pending, out, trial_fn, cache, log))
     ordered = {t.id: results[t.id] for t in sweep.trials}
     written = gather(sweep, ordered, out)

@@ -57,7 +57,10 @@ def local_ray():
     [
         ({"gird": {"seed": [0]}}, r"unknown key 'gird'; did you mean 'grid'\?"),
         ({"grid": {"link_cots": [1.0]}}, r"unknown grid key 'link_cots'; did you mean 'link_cost'\?"),
-        ({"grid": {"link_cost": [2.4, -1.0]}}, r"link_cost=-1\.0.*link_cost: expected a value >= 0 but found -1\.0"),
+        (
+            {"grid": {"link_cost": [2.4, -1.0]}},
+            r"sweep spec: grid trial \(link_cost=-1\.0\): link_cost: expected a value >= 0 but found -1\.0",
+        ),
         ({"grid": {"n_cars": [2, 0]}}, r"n_cars: expected an integer >= 1 but found 0"),
         ({"grid": {"seed": [0, -1]}}, r"seed: expected an integer in \[0, \d+\] but found -1"),
         ({"grid": {"period_steps": [100, 1.5]}}, r"period_steps: expected an integer >= 1 but found 1\.5"),
@@ -123,6 +126,9 @@ def test_trial_ids_are_deterministic_and_search_samples_are_seeded():
     # a change of a trial default is another trial: resume would not reuse the old result
     longer = sw.load_sweep({**s, "trial": {**TINY_TRIAL, "timesteps": 512}})
     assert not {t.id for t in longer.trials} & {t.id for t in a.trials}
+    few = sw.load_sweep({**s, "search": {"num_samples": 10, "space": {"period_steps": {"choice": [50, 100]}}}})
+    assert sorted(t.params["period_steps"] for t in few.trials) == [50, 50, 100, 100]  # x 2 seeds, once each
+    assert few.notes == ["search: 10 samples gave 2 distinct points; each is run once"]
     noisy = sw.load_sweep(spec(noise=[0.02]))
     assert noisy.trials[0].run["env"]["process_noise"] == noisy.trials[0].run["env"]["measurement_noise"] == 0.02
 
@@ -302,5 +308,15 @@ def test_unreachable_address_is_a_clear_error_within_30_s(tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert f"--address 127.0.0.1:{port}: no Ray cluster answers there" in proc.stderr
     assert elapsed < 30
+    assert not (tmp_path / "o").exists()  # nothing written before Ray is reached
     with pytest.raises(sw.SweepError, match="expected HOST:PORT"):
         sw.check_address("not an address")
+
+
+def test_the_specs_in_the_readme_and_benchmarks_are_valid():
+    text = (ROOT / "README.md").read_text()
+    block = text.split("## Sweeps (Ray)")[1].split("```yaml\n")[1].split("```")[0]
+    readme = sw.load_sweep(yaml.safe_load(block), "README")
+    assert len(readme.trials) == 3 * 3 * 3 * 2 * 2 * 20
+    tiny = sw.load_sweep(ROOT / "benchmarks" / "sweeps" / "tiny.yml")
+    assert len(tiny.trials) == 8 and tiny.swept == ["algo", "seed", "n_cars"]
