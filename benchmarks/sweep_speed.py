@@ -38,6 +38,17 @@ sys.path.insert(0, str(ROOT))
 TARGET = 0.6
 
 
+def busy_seconds() -> float:
+    """CPU seconds the whole machine has been busy (every process, every core), from /proc/stat."""
+    try:
+        with open("/proc/stat") as fh:
+            f = [int(x) for x in fh.readline().split()[1:]]
+    except OSError:
+        return float("nan")
+    idle = f[3] + (f[4] if len(f) > 4 else 0)
+    return (sum(f[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
 def tiny_spec(timesteps: int) -> dict:
     return {
         "name": "speed",
@@ -55,10 +66,24 @@ def tiny_spec(timesteps: int) -> dict:
     }
 
 
+def wait_until_quiet(limit_s: float) -> float:
+    """Wait (at most ``limit_s``) until the machine has been nearly idle for 5 s; returns the seconds waited."""
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < limit_s:
+        b0 = busy_seconds()
+        time.sleep(5.0)
+        if (busy_seconds() - b0) / 5.0 < 0.3:
+            break
+    return time.perf_counter() - t0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--timesteps", type=int, default=24576, help="training steps per trial")
+    ap.add_argument(
+        "--wait-quiet", type=float, default=120.0, help="before each run, wait up to S s for an idle machine"
+    )
     args = ap.parse_args()
     cache = Path(tempfile.mkdtemp(prefix="sweep-speed-cache-"))
     os.environ["COALENV_CACHE_DIR"] = str(cache)
@@ -81,6 +106,7 @@ def main() -> int:
     times: dict[str, list[float]] = {"in-process": [], "ray1": [], "ray2": []}
     inits: dict[str, list[float]] = {"ray1": [], "ray2": []}
     loads: dict[str, list[float]] = {k: [] for k in times}
+    busy: dict[str, list[float]] = {k: [] for k in times}
     walls: list[float] = []
 
     def in_process() -> None:
@@ -109,13 +135,18 @@ def main() -> int:
     order = list(runs)
     for rep in range(args.repeats):
         for name in order[rep % 3 :] + order[: rep % 3]:
+            waited = wait_until_quiet(args.wait_quiet)
             loads[name].append(os.getloadavg()[0])
-            t0 = time.perf_counter()
+            t0, b0 = time.perf_counter(), busy_seconds()
             runs[name]()
+            wall = time.perf_counter() - t0
+            busy[name].append((busy_seconds() - b0) / wall)  # cores busy on average, ours and others'
             if name == "in-process":
-                times[name].append(time.perf_counter() - t0)
+                times[name].append(wall)
             print(
-                f"repeat {rep}: {name} {times[name][-1]:.1f} s (load average before: {loads[name][-1]:.2f})", flush=True
+                f"repeat {rep}: {name} {times[name][-1]:.1f} s (load average before: {loads[name][-1]:.2f}; "
+                f"cores busy during: {busy[name][-1]:.2f}; waited {waited:.0f} s for a quiet machine)",
+                flush=True,
             )
     shutil.rmtree(cache, ignore_errors=True)
     med = statistics.median
@@ -124,9 +155,8 @@ def main() -> int:
     ratio_init = (two + med(inits["ray2"])) / (serial + med(inits["ray1"]))
 
     def every(name: str) -> str:
-        return (
-            ", ".join(f"{x:.1f}" for x in times[name]) + " s (load " + ", ".join(f"{x:.2f}" for x in loads[name]) + ")"
-        )
+        t = ", ".join(f"{x:.1f}" for x in times[name])
+        return f"{t} s (cores busy: " + ", ".join(f"{x:.2f}" for x in busy[name]) + ")"
 
     lines = [
         "# Sweep speed: 8 tiny trials on 1 and on 2 local Ray workers",
@@ -151,6 +181,11 @@ def main() -> int:
         f"{two / inproc:.2f}x) | - |",
         "",
         f"Every run: 1 worker {every('ray1')}; 2 workers {every('ray2')}; in-process {every('in-process')}.",
+        "",
+        "Cores busy: the machine's busy CPU time over the run's wall time, from /proc/stat, this "
+        "benchmark's processes and any others together (2.00 = both cores). Alone, a 1-worker or "
+        "in-process run keeps about one core busy and a 2-worker run about two; more than that is "
+        "other work on the machine, which slows the runs it overlaps.",
     ]
     text = "\n".join(lines) + "\n"
     print(text)
