@@ -186,7 +186,10 @@ def _ppo_fps(table, timesteps: int, seed: int) -> float | str:
     from .train import load_hyperparams, make_train_env
 
     torch.set_num_threads(1)
-    run = RunConfig(platoon=table.config)
+    from coalenv.env import EnvOptions
+
+    # a learner's Discrete(2^L) space includes any topology the design dropped: keep the current one then
+    run = RunConfig(platoon=table.config, env=EnvOptions(uncertified_action="keep" if table.dropped else "error"))
     hp = load_hyperparams("ppo", run.env_id)
     n_envs = int(hp.pop("n_envs", 8))
     policy = hp.pop("policy", "MlpPolicy")
@@ -252,6 +255,8 @@ def run_bench(
             print(f"N={n}: decisions, env and PPO ...", flush=True)
         table = _table(n, processes)
         row["certified"] = len(table)
+        row["table_dropped"] = {str(k): v for k, v in table.dropped.items()}
+        row["table_source"] = table.source
         row["decision_s"] = _decision_times(table, repeats, calls=200 if n <= 6 else 50, seed=n)
         row["env_steps_per_s"] = _env_steps_per_s(table, env_steps, repeats, seed=n)
         row["ppo_fps"] = _ppo_fps(table, ppo_steps, seed=n) if ppo_steps > 0 else "skipped"
@@ -322,6 +327,12 @@ def scaling_markdown(result: dict[str, Any]) -> str:
         ]
         lines.append("| " + " | ".join(cells) + " |")
     drops = [(r["n_cars"], k, v) for r in result["rows"] if r.get("design") for k, v in r["design"]["dropped"].items()]
+    drops += [
+        (r["n_cars"], k, v)
+        for r in result["rows"]
+        if not r.get("design")
+        for k, v in r.get("table_dropped", {}).items()
+    ]
     lines.append("")
     if drops:
         lines.append("Dropped topologies (reason kept, never used):")
@@ -373,6 +384,13 @@ def plot_scaling(result: dict[str, Any], path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def rewrite(out: Path) -> None:
+    """Redraw ``scaling.md`` and ``scaling.png`` from ``scaling.json`` (no measurement)."""
+    result = json.loads((out / "scaling.json").read_text())
+    (out / "scaling.md").write_text(scaling_markdown(result))
+    plot_scaling(result, out / "scaling.png")
 
 
 def main_child(argv: list[str]) -> int:

@@ -61,6 +61,11 @@ class EnvOptions:
     """Cost charged (before scaling) on the step that diverges."""
     info_certificate: bool = False
     """Add r_Λ of every topology and whether the choice keeps the certificate to info."""
+    uncertified_action: str = "error"
+    """An action for a topology the design dropped: ``"error"`` (default) raises with the
+    reason; ``"keep"`` applies the current topology instead and says so in
+    ``info["action_replaced"]`` and ``info["requested_topology"]`` (for learners whose
+    ``Discrete(2^L)`` space includes dropped topologies)."""
     worst_case: str = "auto"
     """How ``r_Λ`` (info, the shield) takes the worst case: ``"box"`` (the paper's, N <= 6),
     ``"ellipsoid"`` (exact and tighter) or ``"auto"`` (box up to N = 6)."""
@@ -78,6 +83,7 @@ class EnvOptions:
         from .switching import WORST_CASE_METHODS
 
         choice("worst_case", WORST_CASE_METHODS)
+        choice("uncertified_action", ("error", "keep"))
         for name in ("horizon_s", "reward_scale", "leader_period_s", "diverge_bound", "diverge_penalty"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -318,7 +324,7 @@ class PlatoonEnv(gym.Env):
         self._history: list[int] = []
 
     # ----------------------------------------------------------- helpers
-    def _mask_of(self, action: Any) -> int:
+    def _mask_of(self, action: Any, check: bool = True) -> int:
         if self.action_format == "discrete":
             if isinstance(action, (int, np.integer)) and not isinstance(action, bool):
                 a = int(action)
@@ -338,10 +344,11 @@ class PlatoonEnv(gym.Env):
             ):
                 raise ValueError(f"action: expected an element of {self.action_space} but found {action!r}")
             a = int(arr.astype(np.int64) @ self._weights)
-        if not self._valid[a]:
+        if check and not self._valid[a]:
             raise ValueError(
                 f"action: topology {a} was dropped by the design ({self.gain_table.dropped.get(a, '?')}); "
-                f"certified topologies: {self.gain_table.masks}"
+                f"certified topologies: {self.gain_table.masks}; uncertified_action='keep' applies the "
+                "current topology instead"
             )
         return a
 
@@ -444,10 +451,16 @@ class PlatoonEnv(gym.Env):
         if self._done:
             raise RuntimeError("step() called after the episode ended; call reset() first")
         fast = self._discrete and type(action) is int and 0 <= action < self.n_topologies
-        mask = action if fast else self._mask_of(action)
+        mask = action if fast else self._mask_of(action, check=False)
+        requested = None
         if not self._valid[mask]:
-            self._mask_of(mask)  # raises with the reason the topology was dropped
+            if self.options.uncertified_action != "keep":
+                self._mask_of(mask)  # raises with the reason the topology was dropped
+            requested, mask = mask, self._topology
         obs, reward, diverged, truncated, info = self._advance(mask)
+        if requested is not None:
+            info["action_replaced"] = True
+            info["requested_topology"] = requested
         if obs is None or self._obs_replaced:
             obs = self._obs()
         else:  # ρ, log ρ, time and the link bits are the contiguous tail

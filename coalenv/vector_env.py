@@ -141,9 +141,15 @@ class PlatoonVectorEnv(VectorEnv):
         if not ok:
             raise ValueError(f"actions: expected an element of {self.action_space} but found {actions!r}")
         bad = ~self.model.valid[masks]
+        self._replaced = bad
         if np.any(bad):
+            if self.options.uncertified_action == "keep":
+                return np.where(bad, self._top, masks)  # the current topology, reported in infos
             m = int(masks[np.flatnonzero(bad)[0]])
-            raise ValueError(f"actions: topology {m} was dropped by the design ({self.gain_table.dropped.get(m)})")
+            raise ValueError(
+                f"actions: topology {m} was dropped by the design ({self.gain_table.dropped.get(m)}); "
+                "uncertified_action='keep' applies the current topology instead"
+            )
         return masks
 
     # ----------------------------------------------------------------- API
@@ -260,6 +266,10 @@ class PlatoonVectorEnv(VectorEnv):
             self._reset_many(np.flatnonzero(resetting))
         self._autoreset = diverged | truncated
         rewards = np.where(live, -total / opts.reward_scale, 0.0)
+        if np.any(self._replaced):
+            extra = {"action_replaced": self._replaced.copy()}
+        else:
+            extra = {}
         infos = {
             "cost": {"J_x": jx, "J_e": je, "comm": comm, "total": total},
             "_cost": live.copy(),
@@ -270,6 +280,7 @@ class PlatoonVectorEnv(VectorEnv):
             "diverged": diverged,
             "_diverged": np.ones(K, dtype=bool),
         }
+        infos.update(extra)
         return self._observe(), rewards, diverged, truncated, infos
 
     def close_extras(self, **kwargs: Any) -> None:

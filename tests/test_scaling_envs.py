@@ -105,3 +105,31 @@ def test_env_worst_case_option(paper_table):
         gym.make("coalenv/Platoon-v0", config=CASES["N7-isolated"], worst_case="box")
     with pytest.raises(Exception, match="worst_case: expected one of"):
         gym.make("coalenv/Platoon-v0", worst_case="cube")
+
+
+def test_uncertified_actions_error_or_keep_the_current_topology():
+    from coalenv.design import TopologyGains  # noqa: F401 - a table with a dropped topology
+    from coalenv.gains import GainTable
+
+    base = coalenv.design_gains(CASES["N2"])  # N = 2: topologies 0 and 1
+    table = GainTable(base.config, base.options, {1: base[1]}, {0: "dropped for this test"})
+    env = gym.make("coalenv/Platoon-v0", config=base.config, gain_table=table)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="uncertified_action='keep'"):
+        env.step(0)
+    keep = gym.make("coalenv/Platoon-v0", config=base.config, gain_table=table, uncertified_action="keep")
+    ref = gym.make("coalenv/Platoon-v0", config=base.config, gain_table=table)
+    keep.reset(seed=0)
+    ref.reset(seed=0)
+    o1, r1, *_, info = keep.step(0)
+    o2, r2, *_, info2 = ref.step(1)  # the current topology at the start is all links
+    np.testing.assert_array_equal(o1, o2)
+    assert r1 == r2 and info["action_replaced"] and info["requested_topology"] == 0 and info["topology"] == 1
+    assert "action_replaced" not in info2
+    venv = gym.make_vec(
+        "coalenv/Platoon-v0", num_envs=2, vectorization_mode="vector_entry_point", config=base.config,
+        gain_table=table, uncertified_action="keep",
+    )  # fmt: skip
+    venv.reset(seed=0)
+    _, _, _, _, vinfo = venv.step(np.array([0, 1]))
+    assert list(vinfo["action_replaced"]) == [True, False] and list(vinfo["topology"]) == [1, 1]
