@@ -7,6 +7,7 @@ import re
 import shlex
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -196,8 +197,12 @@ def train(
     stop = _interrupt_callback()
     callbacks = CallbackList([c for c in (ckpt_cb, eval_cb, stop) if c is not None])
     remaining = max(0, timesteps - done)
+    # Ctrl-C stops cleanly; a handler can only be set from the main thread (a Ray Tune trial runs
+    # its function in another thread, and is stopped by Tune)
+    main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.getsignal(signal.SIGINT)
-    signal.signal(signal.SIGINT, stop.request)
+    if main_thread:
+        signal.signal(signal.SIGINT, stop.request)
     t0 = time.perf_counter()
     try:
         if remaining:
@@ -209,7 +214,8 @@ def train(
                 tb_log_name=f"{algo}",
             )
     finally:
-        signal.signal(signal.SIGINT, previous)
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
     if stop.requested:
         if algo in ("ppo", "a2c"):
             # the unfinished rollout was never trained on: count only the steps that were
