@@ -6,6 +6,14 @@ Stable-Baselines3 switcher (`agents.train.train`) and scores it with `agents.eva
 on the held-out initial conditions. Trials run as Ray tasks with one CPU each; a local Ray
 instance is started unless an address is given.
 
+With ``search: {engine: tune, ...}`` the search runs through Ray Tune instead: Tune samples the
+space (a seeded `BasicVariantGenerator`, the grid crossed in with ``tune.grid_search``), and each
+Tune trial (one CPU) runs the same `run_trial`, with the same retry, writes the same trial folder
+and result.json itself and reports the metrics to Tune; Tune's own files go to ``OUT/tune/``.
+A resumed Tune search samples the same points, and a trial that finished returns its stored
+result without training. The workers write ``OUT`` directly, so on a cluster it must be on a
+shared file system.
+
 Every trial is validated before Ray starts (unknown keys, values out of range, unknown
 algorithms or envs). A trial's id is derived from its parameters, so `--resume` finds the
 trials that finished. A trial that raises is run again once; if it fails again it is reported
@@ -47,7 +55,7 @@ import tempfile
 import time
 import traceback
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -91,7 +99,10 @@ SWEEP_VARS = {
     "process_noise": "env",
     "measurement_noise": "env",
 }
-SEARCH_KEYS = ("num_samples", "seed", "space")
+SEARCH_KEYS = ("engine", "num_samples", "seed", "space")
+#: How a search is run: ``random`` expands the samples into trials before Ray starts and runs them as
+#: Ray tasks (the default); ``tune`` samples the space with a seeded Ray Tune searcher, one Tune trial each.
+ENGINES = ("random", "tune")
 DISTRIBUTIONS = ("choice", "uniform", "loguniform", "randint")
 #: Metrics a sweep can rank by; ``vs_lmi`` is the relative paired difference against the LMI switcher.
 METRICS = ("total", "vs_lmi", "J_x", "J_e", "comm", "links_mean", "switches")
@@ -185,6 +196,11 @@ class Sweep:
     spec: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     """Remarks for the user (e.g. duplicate search samples, which are run once)."""
+    engine: str = "random"
+    """``random`` (trials listed here, run as Ray tasks) or ``tune`` (``trials`` is empty until Tune has
+    sampled them; `run_sweep` returns the trials it ran)."""
+    tune: dict[str, Any] | None = None
+    """For ``engine: tune``: the source name, the trial defaults, the grid, the space, num_samples and seed."""
 
     @property
     def group_vars(self) -> list[str]:
@@ -256,10 +272,20 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
     space: dict[str, tuple[str, list]] = {}
     samples: list[dict[str, Any]] = [{}]
     notes: list[str] = []
+    engine = "random"
     if search is not None:
+        engine = search.get("engine", "random")
+        if engine not in ENGINES:
+            near = difflib.get_close_matches(str(engine), ENGINES, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise ConfigError(f"{src}: search.engine: expected one of {list(ENGINES)} but found {engine!r}{hint}")
         space = _check_space(src, search.get("space"), grid)
         n = _int(src, ("search", "num_samples"), search.get("num_samples", 1), 1, 100_000)
         sseed = _int(src, ("search", "seed"), search.get("seed", 0), 0)
+    if engine == "tune":
+        # Tune samples the space; every grid point is built (and so checked) here, the bounds below
+        samples = [{}]
+    elif search is not None:
         drawn = sample_space(space, n, sseed)
         samples = [dict(p) for p in dict.fromkeys(tuple(p.items()) for p in drawn)]
         if len(samples) < n:
@@ -282,7 +308,7 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
     for sample in samples:
         for combo in combos:
             params = {**combo, **sample}
-            values = ", ".join(f"{k}={params[k]!r}" for k in swept)
+            values = ", ".join(f"{k}={params[k]!r}" for k in (grid if engine == "tune" else swept))
             t = _trial(src, (f"{'search' if sample else 'grid'} trial ({values})",), base, params)
             if t.id in seen:
                 raise ConfigError(f"{src}: two trials have the same parameters {params} (trial {t.id})")
@@ -290,10 +316,18 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
             trials.append(t)
     # every (algo, env) pair's hyperparameters, checked once
     checked = set()
+    names = {var: space[var][1] for var in ("algo", "env_id") if var in space}
+    if engine == "tune" and names:  # Tune samples these later: check each choice with every grid point
+        for combo in combos:
+            for vals in itertools.product(*names.values()):
+                trials.append(_trial(src, ("search", "space"), base, {**combo, **dict(zip(names, vals))}))
     for t in trials:
         if (t.algo, t.env_id) not in checked:
             checked.add((t.algo, t.env_id))
             _check_hyperparams(src, t)
+    if engine == "tune":
+        tune = {"src": src, "base": base, "grid": grid, "space": space, "num_samples": n, "seed": sseed}
+        return Sweep(name, [], swept, list(space), metric, mode, dict(spec), notes, engine, tune)
     return Sweep(name, trials, swept, list(space), metric, mode, dict(spec), notes)
 
 
@@ -361,6 +395,43 @@ def sample_space(space: Mapping[str, tuple[str, list]], n: int, seed: int) -> li
                 p[var] = float(f"{math.exp(rng.uniform(math.log(args[0]), math.log(args[1]))):.6g}")
         points.append(p)
     return points
+
+
+def tune_param_space(sweep: Sweep) -> dict[str, Any]:
+    """The Tune ``param_space`` of an ``engine: tune`` sweep: the grid as ``tune.grid_search``, the
+    space as Tune's distributions (``choice`` samples an index into its list, so values keep their
+    types; ``randint`` is inclusive of its high end, as in the random engine)."""
+    from ray import tune
+
+    assert sweep.tune is not None
+    ps: dict[str, Any] = {var: tune.grid_search(list(values)) for var, values in sweep.tune["grid"].items()}
+    for var, (dist, args) in sweep.tune["space"].items():
+        if dist == "choice":
+            ps[var] = tune.choice(list(range(len(args))))
+        elif dist == "randint":
+            ps[var] = tune.randint(args[0], args[1] + 1)
+        elif dist == "uniform":
+            ps[var] = tune.uniform(args[0], args[1])
+        else:
+            ps[var] = tune.loguniform(args[0], args[1])
+    return ps
+
+
+def tune_trial(sweep: Sweep, config: Mapping[str, Any]) -> Trial:
+    """The trial of one Tune config: the same parameters (grid first, then the space), values and id
+    as the random engine would give that point (floats rounded to 6 significant digits)."""
+    assert sweep.tune is not None
+    params: dict[str, Any] = {var: config[var] for var in sweep.tune["grid"]}
+    for var, (dist, args) in sweep.tune["space"].items():
+        v = config[var]
+        if dist == "choice":
+            params[var] = args[int(v)]
+        elif dist == "randint":
+            params[var] = int(v)
+        else:
+            params[var] = float(f"{float(v):.6g}")
+    values = ", ".join(f"{k}={params[k]!r}" for k in sweep.swept)
+    return _trial(sweep.tune["src"], (f"search trial ({values})",), sweep.tune["base"], params)
 
 
 def _trial(src: str, where: tuple, base: Mapping[str, Any], params: Mapping[str, Any], check_only=False) -> Trial:
@@ -750,6 +821,8 @@ def run_sweep(
         raise SweepError(f"{out}: exists and is not a folder")
     if not resume and out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: holds a sweep already; continue it with --resume or choose another --out")
+    if sweep.engine == "tune":
+        return _run_sweep_tune(sweep, out, address, workers, resume, trial_fn, log)
     done: dict[str, dict[str, Any]] = {}
     if resume:
         for t in sweep.trials:
@@ -807,22 +880,13 @@ def _run_on_ray(ray, pending: list[Trial], out: Path, trial_fn, env, log) -> dic
             except ray.exceptions.RayError as exc:  # the worker died, or the task could not run
                 outcome = {"ok": False, "attempt": attempt, "error": f"{type(exc).__name__}: {exc}".strip()}
                 outcome["traceback"] = str(exc)
-            st = state[t.id]
-            st["timings"].append({"attempt": attempt, **outcome.get("timings", {})})
-            _unpack(out, t, outcome.pop("archive", None))
-            if not outcome["ok"]:
-                st["errors"].append({"attempt": attempt, "error": outcome["error"], "traceback": outcome["traceback"]})
-            if not outcome["ok"] and attempt < MAX_ATTEMPTS:
+            res = _record_attempt(out, t, attempt, outcome, state[t.id], submitted)
+            if res is None:
                 first = outcome["error"].splitlines()[0]
                 log(f"  trial {t.id} failed (attempt {attempt} of {MAX_ATTEMPTS}), retrying: {first}")
-                _write_json(out / "trials" / t.id / "result.json", _result(t, "retrying", attempt, st, outcome))
                 submit(t, attempt + 1)
                 continue
             k += 1
-            status = "finished" if outcome["ok"] else "failed"
-            res = _result(t, status, attempt, st, outcome)
-            res["submitted"], res["recorded"] = submitted, time.time()
-            _write_json(out / "trials" / t.id / "result.json", res)
             results[t.id] = res
             if outcome["ok"]:
                 wall = outcome["timings"].get("wall_s", 0.0)
@@ -835,6 +899,148 @@ def _run_on_ray(ray, pending: list[Trial], out: Path, trial_fn, env, log) -> dic
         log(f"interrupted: {len(results)} trials recorded; continue with --resume")
         raise
     return results
+
+
+def _import_tune():
+    try:
+        from ray import tune
+    except ImportError:
+        raise SweepError(
+            "search.engine 'tune' runs on Ray Tune, which the ray extra installs (ray[tune]): "
+            "pip install 'coalenv[ray]' (or pip install -e '.[ray]')"
+        ) from None
+    return tune
+
+
+def _run_sweep_tune(sweep: Sweep, out: Path, address, workers, resume, trial_fn, log) -> SweepResult:
+    """``engine: tune``: one Tune trial per sampled point (crossed with the grid), each running
+    `run_trial` with one retry and writing ``OUT/trials/ID`` itself (the driver's file system)."""
+    assert sweep.tune is not None
+    tune = _import_tune()
+    from ray.tune.search import BasicVariantGenerator
+
+    out = out.resolve()
+    done_before: set[str] = set()
+    if resume:
+        for p in out.glob("trials/*/result.json"):
+            with contextlib.suppress(OSError, ValueError):
+                r = json.loads(p.read_text())
+                if r.get("status") == "finished" and r.get("id") == p.parent.name:
+                    done_before.add(p.parent.name)
+    for note in sweep.notes:
+        log(note)
+    with ray_session(address, workers):
+        (out / "trials").mkdir(parents=True, exist_ok=True)
+        (out / "spec.yml").write_text(yaml.safe_dump(sweep.spec, sort_keys=False))
+        storage = out / "tune"
+        storage.mkdir(exist_ok=True)
+        name = f"{sweep.name}-{len(list(storage.glob(sweep.name + '-*'))) + 1}"
+        n = sweep.tune["num_samples"]
+        log(
+            f"sweep {sweep.name}: Ray Tune, {n} samples x {max(1, math.prod(map(len, sweep.tune['grid'].values())))}"
+            f" grid points"
+            + (f", {len(done_before)} trials finished before (resume)" if resume else "")
+            + f"; writing {out} (Tune's files in {storage / name})"
+        )
+        cache = {k: os.environ[k] for k in ("COALENV_CACHE_DIR",) if k in os.environ}
+        searcher = BasicVariantGenerator(
+            constant_grid_search=True, random_state=np.random.default_rng([SEARCH_TAG, sweep.tune["seed"]])
+        )
+        tuner = tune.Tuner(
+            tune.with_resources(_tune_trainable(sweep, out, trial_fn, cache), {"cpu": 1}),
+            param_space=tune_param_space(sweep),
+            tune_config=tune.TuneConfig(metric=sweep.metric, mode=sweep.mode, num_samples=n, search_alg=searcher),
+            run_config=tune.RunConfig(
+                name=name, storage_path=str(storage), failure_config=tune.FailureConfig(max_failures=1), verbose=0
+            ),
+        )
+        grid = tuner.fit()
+    trials: dict[str, Trial] = {}
+    results: dict[str, dict[str, Any]] = {}
+    for r in grid:
+        t = tune_trial(sweep, r.config)
+        if t.id in trials:
+            continue
+        trials[t.id] = t
+        res = load_result(out, t)
+        if r.error is not None or res is None or res.get("status") not in ("finished", "failed"):
+            # the trainable itself died (twice: Tune restarts it once) before it could record the trial
+            err = f"{type(r.error).__name__}: {r.error}".strip() if r.error is not None else "no result recorded"
+            st = {"errors": [{"attempt": MAX_ATTEMPTS, "error": err, "traceback": str(r.error)}], "timings": []}
+            res = _result(t, "failed", MAX_ATTEMPTS, st, {"ok": False, "error": err})
+            _result_path(out, t).parent.mkdir(parents=True, exist_ok=True)
+            _write_json(_result_path(out, t), res)
+        results[t.id] = res
+    if len(trials) < len(grid):
+        log(f"search: {len(grid)} Tune trials gave {len(trials)} distinct points; each is run once")
+    sweep = replace(sweep, trials=list(trials.values()))
+    planned = [{"id": t.id, "params": t.params} for t in sweep.trials]
+    _write_json(out / "sweep.json", {"name": sweep.name, "swept": sweep.swept, "trials": planned, "engine": "tune"})
+    for k, (tid, r) in enumerate(results.items(), 1):
+        if r["status"] == "finished":
+            log(f"[{k}/{len(results)}] {tid}: total cost {r['metrics']['total']:.1f}")
+        else:
+            log(f"[{k}/{len(results)}] {tid}: FAILED after {r['attempts']} attempts: {r['error'].splitlines()[0]}")
+    written = gather(sweep, results, out)
+    res = SweepResult(out, results, [i for i in results if i not in done_before], written)
+    for p in written:
+        log(f"wrote {p}")
+    if res.failed:
+        log(f"{len(res.failed)} of {len(results)} trials failed (see the failures in {out / 'results.md'})")
+    return res
+
+
+def _tune_trainable(sweep: Sweep, out: Path, trial_fn: TrialFn | None, env: Mapping[str, str]):
+    """Tune's function trainable: build the trial of its config, run it (`_run_or_reuse`), report."""
+
+    def coalenv_trial(config: dict[str, Any]) -> None:
+        from ray import tune
+
+        t = tune_trial(sweep, config)
+        res = _run_or_reuse(t, out, trial_fn, env)
+        metrics = res.get("metrics") or {}
+        report = {"coalenv_id": t.id, "status": res["status"], "attempts": res["attempts"]}
+        report.update({m: float(metrics[m]) if m in metrics else math.nan for m in METRICS})
+        tune.report(report)
+
+    return coalenv_trial
+
+
+def _run_or_reuse(t: Trial, out: Path, trial_fn: TrialFn | None, env: Mapping[str, str]) -> dict[str, Any]:
+    """The stored result of ``t`` if it finished before (resume, or a duplicate sample), else run it
+    with one retry. A lock per trial id keeps two Tune trials of the same point from both running it."""
+    import fcntl
+
+    locks = out / "tune" / "locks"
+    locks.mkdir(parents=True, exist_ok=True)
+    with open(locks / f"{t.id}.lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        r = load_result(out, t)
+        if r is not None and r.get("status") == "finished" and r.get("id") == t.id:
+            return r
+        st: dict[str, Any] = {"errors": [], "timings": []}
+        for attempt in range(1, MAX_ATTEMPTS + 1):
+            submitted = time.time()
+            res = _record_attempt(out, t, attempt, run_trial(t, attempt, trial_fn, env), st, submitted)
+            if res is not None:
+                return res
+    raise AssertionError("unreachable: the last attempt always records a result")
+
+
+def _record_attempt(out: Path, t: Trial, attempt: int, outcome: dict, st: dict, submitted: float) -> dict | None:
+    """Unpack an attempt's folder into ``OUT/trials/ID`` and write its result.json; returns the
+    result, or None when the attempt failed and another one is due (result.json says retrying)."""
+    st["timings"].append({"attempt": attempt, **outcome.get("timings", {})})
+    _unpack(out, t, outcome.pop("archive", None))
+    if not outcome["ok"]:
+        st["errors"].append({"attempt": attempt, "error": outcome["error"], "traceback": outcome["traceback"]})
+    if not outcome["ok"] and attempt < MAX_ATTEMPTS:
+        _write_json(_result_path(out, t), _result(t, "retrying", attempt, st, outcome))
+        return None
+    res = _result(t, "finished" if outcome["ok"] else "failed", attempt, st, outcome)
+    res["submitted"], res["recorded"] = submitted, time.time()
+    _write_json(_result_path(out, t), res)
+    return res
 
 
 def _result(t: Trial, status: str, attempts: int, st: dict, outcome: dict) -> dict[str, Any]:

@@ -78,6 +78,25 @@ def local_ray():
         ({"search": {"num_samples": 0, "space": {"n_cars": {"randint": [2, 3]}}}}, r"num_samples: expected an integer"),
         ({"grid": {"noise": [0.0]}, "search": {"space": {"process_noise": {"choice": [0.1]}}}}, r"sweep either"),
         ({"metric": "cost"}, r"metric: expected one of"),
+        (
+            {"search": {"engine": "tunes", "space": {"n_cars": {"randint": [2, 3]}}}},
+            r"search\.engine: expected one of \['random', 'tune'\] but found 'tunes'; did you mean 'tune'\?",
+        ),
+        (
+            {"search": {"engine": "tune", "space": {"link_cost": {"uniform": [-1.0, 3.0]}}}},
+            r"search\.space\.link_cost\.uniform\.0: link_cost: expected a value >= 0",
+        ),
+        (
+            {
+                "search": {"engine": "tune", "space": {"algo": {"choice": ["ppo", "dqn"]}}},
+                "trial": {**TINY_TRIAL, "hyperparams": {"dqn": {"n_step": 8}}},
+            },
+            r"unknown hyperparameter",
+        ),
+        (
+            {"search": {"engine": "tune", "space": {"n_cars": {"randint": [2, 3]}}, "sede": 1}},
+            r"unknown search key 'sede'",
+        ),
     ],
 )
 def test_bad_specs_are_errors_before_any_trial(tmp_path, monkeypatch, change, match):
@@ -320,3 +339,108 @@ def test_the_specs_in_the_readme_and_benchmarks_are_valid():
     assert len(readme.trials) == 3 * 3 * 3 * 2 * 2 * 20
     tiny = sw.load_sweep(ROOT / "benchmarks" / "sweeps" / "tiny.yml")
     assert len(tiny.trials) == 8 and tiny.swept == ["algo", "seed", "n_cars"]
+
+
+# ------------------------------------------------------------------ engine: tune
+
+
+def tune_spec(grid, space, num_samples=2, seed=0, trial=None):
+    return {
+        "name": "tt",
+        "trial": dict(trial or TINY_TRIAL),
+        "grid": grid,
+        "search": {"engine": "tune", "num_samples": num_samples, "seed": seed, "space": space},
+    }
+
+
+def test_tune_configs_map_to_the_trials_of_the_random_engine():
+    space = {
+        "link_cost": {"loguniform": [0.5, 5.0]},
+        "period_steps": {"choice": [50, 100]},
+        "n_cars": {"randint": [2, 3]},
+    }
+    rnd = sw.load_sweep({**spec(seed=[0, 1]), "search": {"num_samples": 3, "space": space}})
+    tuned = sw.load_sweep(tune_spec({"seed": [0, 1]}, space))
+    assert tuned.engine == "tune" and tuned.trials == [] and tuned.swept == rnd.swept
+    ps = sw.tune_param_space(tuned)
+    assert ps["seed"] == {"grid_search": [0, 1]}
+    assert ps["n_cars"].lower == 2 and ps["n_cars"].upper == 3 + 1  # inclusive, as in the random engine
+    for t in rnd.trials:
+        # Tune's choice samples an index into the list; its floats are rounded as the random engine's
+        config = {**t.params, "period_steps": [50, 100].index(t.params["period_steps"])}
+        config["link_cost"] = t.params["link_cost"] * (1 + 1e-12)
+        assert sw.tune_trial(tuned, config) == t
+
+
+def test_tune_search_on_two_local_workers(tmp_path, local_ray):
+    out = tmp_path / "sw"
+    s = tune_spec({"seed": [0]}, {"link_cost": {"uniform": [1.0, 3.0]}}, trial={**TINY_TRIAL, "platoon": {"n_cars": 2}})
+    res = sw.run_sweep(s, out)
+    assert not res.failed and len(res.results) == 2 and sorted(res.ran) == sorted(res.results)
+    costs = sorted(r["params"]["link_cost"] for r in res.results.values())
+    assert len(set(costs)) == 2 and all(1.0 <= c < 3.0 for c in costs)
+    on_disk = {}
+    for tid, r in res.results.items():
+        folder = out / "trials" / tid
+        assert (folder / "train/model.zip").exists() and (folder / "commands.txt").exists()
+        on_disk[tid] = json.loads((folder / "result.json").read_text())
+        assert on_disk[tid]["status"] == "finished" and on_disk[tid]["attempts"] == 1
+        assert on_disk[tid]["trial"]["run"]["platoon"]["link_cost"] == r["params"]["link_cost"]
+        doc = json.loads((folder / "evaluate/eval.json").read_text())
+        assert on_disk[tid]["metrics"]["total"] == doc["policies"]["ppo:train"]["total"]["mean"]
+    # the gathered tables are the result files
+    with open(out / "trials.csv") as fh:
+        rows = {r["id"]: r for r in csv.DictReader(fh)}
+    assert sorted(rows) == sorted(on_disk)
+    for tid, row in rows.items():
+        assert float(row["total"]) == on_disk[tid]["metrics"]["total"]
+        assert float(row["link_cost"]) == on_disk[tid]["params"]["link_cost"]
+    with open(out / "results.csv") as fh:
+        groups = {float(r["link_cost"]): float(r["total"]) for r in csv.DictReader(fh)}
+    assert groups == {r["params"]["link_cost"]: r["metrics"]["total"] for r in on_disk.values()}
+    # Tune ran them: its own files are under OUT/tune, with the metrics each trial reported
+    reported = {}
+    for p in (out / "tune").glob("tt-1/*/result.json"):
+        last = json.loads(p.read_text().splitlines()[-1])
+        reported[last["coalenv_id"]] = last["total"]
+    assert reported == {tid: r["metrics"]["total"] for tid, r in on_disk.items()}
+    planned = json.loads((out / "sweep.json").read_text())
+    assert planned["engine"] == "tune" and sorted(t["id"] for t in planned["trials"]) == sorted(on_disk)
+
+
+def test_tune_failed_trial_is_retried_once_then_reported_and_resume_skips_finished(tmp_path, local_ray):
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    out = tmp_path / "sw"
+    s = tune_spec({"seed": [0, 1, 2]}, {"n_cars": {"randint": [2, 3]}}, num_samples=1, seed=5)
+    res = sw.run_sweep(s, out, trial_fn=make_hook(marks, always_fail_seed=1, flaky_seed=2))
+    by_seed = {r["params"]["seed"]: r for r in res.results.values()}
+    assert len(by_seed) == 3 and len({r["params"]["n_cars"] for r in by_seed.values()}) == 1
+    bad, flaky = by_seed[1], by_seed[2]
+    assert by_seed[0]["status"] == "finished" and by_seed[0]["attempts"] == 1
+    assert bad["status"] == "failed" and bad["attempts"] == 2 and bad["error"] == "RuntimeError: boom for seed 1"
+    assert [e["attempt"] for e in bad["errors"]] == [1, 2] and "Traceback" in bad["errors"][1]["traceback"]
+    assert flaky["status"] == "finished" and flaky["attempts"] == 2
+    assert flaky["errors"][0]["error"] == "ValueError: flaky first attempt"
+    assert res.failed == [bad["id"]]
+    assert sorted(calls(marks)) == sorted([by_seed[0]["id"]] + [bad["id"]] * 2 + [flaky["id"]] * 2)
+    assert "boom for seed 1" in (out / "trials" / bad["id"] / "log.txt").read_text()
+    md = (out / "results.md").read_text()
+    n = bad["params"]["n_cars"]
+    assert f"- `{bad['id']}` (failed after 2 attempts): RuntimeError: boom for seed 1" in md
+    assert f"| {n} | 2/3 (1 failed) | {1000 + 10 * n + 1:.1f} ± 1.4 |" in md  # seeds 0 and 2
+    with open(out / "trials.csv") as fh:
+        rows = {r["id"]: r for r in csv.DictReader(fh)}
+    assert rows[bad["id"]]["status"] == "failed" and "boom" in rows[bad["id"]]["error"]
+    with pytest.raises(FileExistsError, match="continue it with --resume"):
+        sw.run_sweep(s, out, trial_fn=make_hook(marks, None, None))
+    # resume: Tune samples the same point; the finished trials return their stored result unrun
+    mtimes = {i: (out / "trials" / i / "result.json").stat().st_mtime_ns for i in (by_seed[0]["id"], flaky["id"])}
+    (marks / "calls.log").unlink()
+    again = sw.run_sweep(s, out, resume=True, trial_fn=make_hook(marks, always_fail_seed=None, flaky_seed=None))
+    assert sorted(again.results) == sorted(res.results) and not again.failed
+    assert again.ran == [bad["id"]] and calls(marks) == [bad["id"]]
+    assert again.results[bad["id"]]["attempts"] == 1
+    for i, m in mtimes.items():
+        assert (out / "trials" / i / "result.json").stat().st_mtime_ns == m
+    assert sorted(p.name for p in (out / "tune").iterdir()) == ["locks", "tt-1", "tt-2"]
