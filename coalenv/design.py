@@ -102,6 +102,13 @@ def _q_diag(config: PlatoonConfig, with_e: bool) -> np.ndarray:
     return np.concatenate(parts)
 
 
+def _omega_bounds(config: PlatoonConfig) -> np.ndarray:
+    """Half-widths of the box V_o on ``ω = [x; u]``, shape ``(4N,)``."""
+    return np.concatenate(
+        [np.tile(np.array(config.omega_bound_state), config.n_cars), np.full(config.n_u, config.omega_bound_input)]
+    )
+
+
 def observer_vertices(config: PlatoonConfig, e_mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The vertices of ``V_o`` that matter for ``E ω``, and ``E ω`` at each.
 
@@ -110,12 +117,7 @@ def observer_vertices(config: PlatoonConfig, e_mat: np.ndarray) -> tuple[np.ndar
     vertices for ``m`` nonzero columns (one vertex ``ω = 0`` if ``E = 0``).
     Returns ``(omega (V, 4N), e_omega (V, 3N))``.
     """
-    bounds = np.concatenate(
-        [
-            np.tile(np.array(config.omega_bound_state), config.n_cars),
-            np.full(config.n_u, config.omega_bound_input),
-        ]
-    )
+    bounds = _omega_bounds(config)
     cols = np.flatnonzero(np.any(e_mat != 0.0, axis=0))
     if cols.size == 0:
         omega = np.zeros((1, bounds.size))
@@ -546,9 +548,9 @@ def observer_key(config: PlatoonConfig, mask: int, options: DesignOptions) -> st
     mk = topology_masks(mask, config)
     a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
     e_mat = np.hstack([p.A - a_lam, p.B - b_lam])
-    omega, _ = observer_vertices(config, e_mat)
+    used = np.where(np.any(e_mat != 0.0, axis=0), _omega_bounds(config), 0.0)  # the V_o bounds E ω sees
     opts = [options.epsilon, options.observer_margin, options.tol, options.max_iter, options.observer]
-    return digest("observer", DESIGN_VERSION, a_lam, p.C, observer_matrix(config), e_mat, np.abs(omega[0]),
+    return digest("observer", DESIGN_VERSION, a_lam, p.C, observer_matrix(config), e_mat, used,
                   mk["L"], opts, _solver_fingerprint("observer"))  # fmt: skip
 
 
@@ -578,69 +580,71 @@ def design_topology(
     mk = topology_masks(mask, config)
     status: dict[str, str] = {}
     sources: dict[str, str] = {}
-    key = controller_key(config, mask, options)
-    hit = cache.get("controller", key)
-    if hit is not None:
-        (arr, meta), sources["controller"] = hit, "cache"
-        st, k, pz = meta["status"], arr["K"], arr["Pz"]
-    else:
-        try:
-            st, k, pz, _ = design_controller(config, mask, options)
-            if k is None or theorem1_margin(config, _project_k(config, mk, k), pz)[0] < -CONTROLLER_TOL:
-                # measured: near the boundary Clarabel's chordal solve can come back inaccurate
-                # (AlmostSolved, Theorem 1 violated by ~1e-3); a stricter LMI margin cures it
-                stricter = CONTROLLER_RETRY_FACTOR * options.controller_margin
-                retry = dataclasses.replace(options, controller_margin=stricter)
-                st2, k, pz, _ = design_controller(config, mask, retry)
-                st = f"{st} (retry with margin {retry.controller_margin:g}: {st2})"
-        except Exception as exc:  # solver missing or crashed
-            return f"controller: solver error {type(exc).__name__}: {exc}"
-        sources["controller"] = "solved"
-        if k is not None:
-            cache.put("controller", key, {"K": k, "Pz": pz}, {"status": st})
-    status["controller"] = st
-    if k is None:
-        return f"controller: solver status {st}"
-    k = _project_k(config, mk, k)
-    kx, ku = k[:, : config.n_x], k[:, config.n_x :]
-    key = observer_key(config, mask, options)
-    hit = cache.get("observer", key)
-    if hit is not None:
-        (arr, meta), sources["observer"] = hit, "cache"
-        st, gain_l, beta, sigma = meta["status"], arr["L"], float(meta["beta"]), float(meta["sigma"])
-    else:
-        try:
-            st, gain_l, beta, sigma, _ = design_observer(config, mask, options)
-        except Exception as exc:
-            return f"observer: solver error {type(exc).__name__}: {exc}"
-        sources["observer"] = "solved"
-        if gain_l is not None:
-            cache.put("observer", key, {"L": gain_l}, {"status": st, "beta": beta, "sigma": sigma})
-    status["observer"] = st
-    if gain_l is None:
-        return f"observer: solver status {st}"
-    gain_l = np.where(mk["L"], gain_l, 0.0)
+
+    def stage(name: str, key: str, solve):
+        """``(arrays | None, meta)`` of one problem, from the cache or ``solve() -> (status, arrays, meta)``."""
+        hit = cache.get(name, key)
+        if hit is not None:
+            arrays, meta = hit
+            sources[name] = "cache"
+        else:
+            st, arrays, meta = solve()
+            meta = {"status": st, **meta}
+            sources[name] = "solved"
+            if arrays is not None:
+                cache.put(name, key, arrays, meta)
+        status[name] = meta["status"]
+        return arrays, meta
+
+    def solve_controller():
+        st, k, pz, _ = design_controller(config, mask, options)
+        if k is None or theorem1_margin(config, _project_k(config, mk, k), pz)[0] < -CONTROLLER_TOL:
+            # measured: near the boundary Clarabel's chordal solve can come back inaccurate
+            # (AlmostSolved, Theorem 1 violated by ~1e-3); a stricter LMI margin cures it
+            stricter = CONTROLLER_RETRY_FACTOR * options.controller_margin
+            retry = dataclasses.replace(options, controller_margin=stricter)
+            st2, k, pz, _ = design_controller(config, mask, retry)
+            st = f"{st} (retry with margin {retry.controller_margin:g}: {st2})"
+        return st, None if k is None else {"K": k, "Pz": pz}, {}
+
+    def solve_observer():
+        st, gain_l, beta, sigma, _ = design_observer(config, mask, options)
+        return st, None if gain_l is None else {"L": gain_l}, {"beta": beta, "sigma": sigma}
+
+    try:
+        arr, meta = stage("controller", controller_key(config, mask, options), solve_controller)
+    except Exception as exc:  # solver missing or crashed
+        return f"controller: solver error {type(exc).__name__}: {exc}"
+    if arr is None:
+        return f"controller: solver status {meta['status']}"
+    k = _project_k(config, mk, arr["K"])
+    kx, ku, pz = k[:, : config.n_x], k[:, config.n_x :], arr["Pz"]
+    try:
+        arr, meta = stage("observer", observer_key(config, mask, options), solve_observer)
+    except Exception as exc:
+        return f"observer: solver error {type(exc).__name__}: {exc}"
+    if arr is None:
+        return f"observer: solver status {meta['status']}"
+    gain_l = np.where(mk["L"], arr["L"], 0.0)
+    beta, sigma = float(meta["beta"]), float(meta["sigma"])
     if sigma < -SIGMA_CLIP_TOL:
         return f"observer: σ = {sigma:.3g} < 0 beyond round-off"
     sigma = max(sigma, 0.0)  # σ ≈ -1e-10 when E = 0 (SPEC §4); raising σ only relaxes the LMI
     p = plant(config)
     a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
     key = analysis_key(config, mask, closed_loop_matrix(p, a_lam, b_lam, kx, ku, gain_l), options)
-    hit = cache.get("analysis", key)
-    if hit is not None:
-        (arr, meta), sources["analysis"] = hit, "cache"
-        st, pmat = meta["status"], arr["P"]
-    else:
-        try:
-            st, pmat, _ = design_analysis(config, mask, kx, ku, gain_l, options)
-        except Exception as exc:
-            return f"analysis: solver error {type(exc).__name__}: {exc}"
-        sources["analysis"] = "solved"
-        if pmat is not None:
-            cache.put("analysis", key, {"P": pmat}, {"status": st})
-    status["analysis"] = st
-    if pmat is None:
-        return f"analysis: solver status {st}"
+
+    def solve_analysis():
+        st, pmat, _ = design_analysis(config, mask, kx, ku, gain_l, options)
+        return st, None if pmat is None else {"P": pmat}, {}
+
+    try:
+        arr, meta = stage("analysis", key, solve_analysis)
+    except Exception as exc:
+        return f"analysis: solver error {type(exc).__name__}: {exc}"
+    if arr is None:
+        return f"analysis: solver status {meta['status']}"
+    pmat = arr["P"]
     structured = options.analysis != "lyapunov"
     pmat = 0.5 * (pmat + pmat.T)
     if structured:

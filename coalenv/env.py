@@ -352,6 +352,15 @@ class PlatoonEnv(gym.Env):
             )
         return a
 
+    def _applied(self, mask: int) -> tuple[int, int | None]:
+        """``(mask to apply, requested mask or None)``: a dropped topology raises, or with
+        ``uncertified_action="keep"`` gives way to the current one."""
+        if self._valid[mask]:
+            return mask, None
+        if self.options.uncertified_action != "keep":
+            self._mask_of(mask)  # raises with the reason the topology was dropped
+        return self._topology, mask
+
     def _build_fast_paths(self) -> None:
         """Precompute the linear part of the observation and the fused jump matrices."""
         from .observation import RHO_SCALE, U_SCALE, X_SCALE
@@ -451,12 +460,7 @@ class PlatoonEnv(gym.Env):
         if self._done:
             raise RuntimeError("step() called after the episode ended; call reset() first")
         fast = self._discrete and type(action) is int and 0 <= action < self.n_topologies
-        mask = action if fast else self._mask_of(action, check=False)
-        requested = None
-        if not self._valid[mask]:
-            if self.options.uncertified_action != "keep":
-                self._mask_of(mask)  # raises with the reason the topology was dropped
-            requested, mask = mask, self._topology
+        mask, requested = self._applied(action if fast else self._mask_of(action, check=False))
         obs, reward, diverged, truncated, info = self._advance(mask)
         if requested is not None:
             info["action_replaced"] = True

@@ -243,11 +243,7 @@ class PlatoonParallelEnv(ParallelEnv):
             raise RuntimeError("step() called after the episode ended; call reset() first")
         mask = self.topology_of(actions)
         env = self._env
-        requested = None
-        if not env._valid[mask]:
-            if env.options.uncertified_action != "keep":
-                env._mask_of(mask)  # raises with the reason the topology was dropped
-            requested, mask = mask, env._topology
+        mask, requested = env._applied(mask)
         xi0 = env._xi
         linear, reward, term, trunc, info = env._advance(mask)
         if requested is not None:

@@ -50,6 +50,13 @@ _SECULAR_ITERS = 30
 _SECULAR_STEP_TOL = 1e-12
 
 
+def _check_rho(rho: float | np.ndarray) -> np.ndarray:
+    r = np.asarray(rho, dtype=float)
+    if not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise ValueError(f"rho: expected finite values >= 0 but found {rho!r}")
+    return r
+
+
 def resolve_method(method: str, n_x: int) -> str:
     """``"box"`` or ``"ellipsoid"`` for ``method`` at state dimension ``n_x``; errors name the fix."""
     if method not in WORST_CASE_METHODS:
@@ -122,10 +129,7 @@ class SwitchingRule:
         A scalar ``ρ`` gives shape ``(3N,)``; one ``ρ`` per topology ``(K,)``
         gives ``(K, 3N)``.
         """
-        r = np.asarray(rho, dtype=float)
-        if not np.all(np.isfinite(r)) or np.any(r < 0):
-            raise ValueError(f"rho: expected finite values >= 0 but found {rho!r}")
-        return np.sqrt(r)[..., None] * self._d
+        return np.sqrt(_check_rho(rho))[..., None] * self._d
 
     def worst_case(self, xhat: np.ndarray, u: np.ndarray, rho: float | np.ndarray) -> np.ndarray:
         """``max ξᵀ P_Λ ξ`` over the box vertices or the ellipsoid, for every topology; ``(K,)``.
@@ -156,9 +160,7 @@ class SwitchingRule:
         Both bound the exact maximum (``lower ≤ max ≤ upper``); their gap is
         at round-off when the iteration has converged.
         """
-        r = np.asarray(rho, dtype=float)
-        if not np.all(np.isfinite(r)) or np.any(r < 0):
-            raise ValueError(f"rho: expected finite values >= 0 but found {rho!r}")
+        r = _check_rho(rho)
         k = len(self.masks)
         if r.shape not in ((), (k,)):
             raise ValueError(f"rho: expected a scalar or one value per topology, shape ({k},), but found {r.shape}")
