@@ -186,7 +186,7 @@ def _ppo_fps(table, timesteps: int, seed: int) -> float | str:
     from .train import load_hyperparams, make_train_env
 
     torch.set_num_threads(1)
-    from coalenv.env import EnvOptions
+    from coalenv.episode import EnvOptions
 
     # a learner's Discrete(2^L) space includes any topology the design dropped: keep the current one then
     run = RunConfig(platoon=table.config, env=EnvOptions(uncertified_action="keep" if table.dropped else "error"))

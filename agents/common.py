@@ -11,11 +11,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from coalenv.config import ConfigError, PlatoonConfig, _read_mapping
-from coalenv.env import EnvOptions, sample_initial_state
+from coalenv.config import ConfigError, PlatoonConfig, check_keys, read_mapping
+from coalenv.episode import EnvOptions, sample_initial_state
 
 ALGOS = ("ppo", "a2c", "dqn")
-ENV_IDS = ("coalenv/Platoon-v0", "coalenv/PlatoonShielded-v0", "coalenv/PlatoonMA-v0")
+#: The multi-agent (PettingZoo) env: registered in PettingZoo's registry by ``import coalenv``.
+MULTI_AGENT_ID = "coalenv/PlatoonMA-v1"
+ENV_IDS = ("coalenv/Platoon-v0", "coalenv/PlatoonShielded-v0", MULTI_AGENT_ID)
 HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
 
 #: Tags of the random streams behind the validation and held-out initial states. Training
@@ -54,9 +56,7 @@ class RunConfig:
         if unknown:
             raise ConfigError(f"run config: unknown key(s) {unknown}; valid keys are ['env_id', 'platoon', 'env']")
         env_opts = dict(data.get("env") or {})
-        from coalenv.config import _check_keys
-
-        _check_keys(EnvOptions, env_opts)
+        check_keys(EnvOptions, env_opts)
         eid = env_id or data.get("env_id", "coalenv/Platoon-v0")
         check_name("env", eid, ENV_IDS)
         return cls(eid, PlatoonConfig.from_dict(data.get("platoon") or {}), EnvOptions(**env_opts))
@@ -65,7 +65,7 @@ class RunConfig:
     def from_file(cls, path: str | Path | None, env_id: str | None = None) -> RunConfig:
         if path is None:
             return cls(check_name("env", env_id or "coalenv/Platoon-v0", ENV_IDS))
-        return cls.from_mapping(_read_mapping(path, "run config"), env_id)
+        return cls.from_mapping(read_mapping(path, "run config"), env_id)
 
     def to_dict(self) -> dict[str, Any]:
         import dataclasses
@@ -78,9 +78,22 @@ class RunConfig:
         return {"config": self.platoon, **dataclasses.asdict(self.env), **overrides}
 
     def make_env(self, **overrides: Any) -> gym.Env:
-        """One single-agent env (``coalenv/PlatoonMA-v0`` gives the underlying Platoon env)."""
-        eid = "coalenv/Platoon-v0" if self.env_id == "coalenv/PlatoonMA-v0" else self.env_id
+        """One single-agent env (the multi-agent id gives the underlying Platoon env)."""
+        eid = "coalenv/Platoon-v0" if self.multi_agent else self.env_id
         return gym.make(eid, **self.env_kwargs(**overrides))
+
+    @property
+    def multi_agent(self) -> bool:
+        """Whether the run's env is a PettingZoo one (from PettingZoo's registry)."""
+        import pettingzoo
+
+        return self.env_id in pettingzoo.parallel_registry
+
+    def make_parallel_env(self, **overrides: Any):
+        """The run's PettingZoo env, made through PettingZoo's registry."""
+        import pettingzoo
+
+        return pettingzoo.make("parallel", self.env_id, **self.env_kwargs(**overrides))
 
 
 class FixedInitialStates(gym.Wrapper):

@@ -45,7 +45,7 @@ class PolicyRunner:
         switches = 0
         for info in steps:
             for k in out:
-                out[k] += info["cost"][k]
+                out[k] += info[f"cost_{k}"]
             top = int(info["topology"])
             switches += top != prev
             prev = top
@@ -134,10 +134,8 @@ def load_model_runner(path: Path, run: RunConfig) -> PolicyRunner:
         import warnings
 
         warnings.warn(f"{label}: evaluated on another platoon or env options than it was trained on", stacklevel=2)
-    if env_id == "coalenv/PlatoonMA-v0":
-        import coalenv
-
-        env = coalenv.parallel_env(**run.env_kwargs())
+    if RunConfig(env_id, run.platoon, run.env).multi_agent:
+        env = RunConfig(env_id, run.platoon, run.env).make_parallel_env()
         check_spaces(model, _AgentSpaces(env), str(model_path), hint)
         return PolicyRunner(label, model, env, multi_agent=True)
     shielded = env_id == "coalenv/PlatoonShielded-v0"

@@ -64,7 +64,7 @@ import yaml
 
 from coalenv.config import ConfigError, PlatoonConfig
 
-from .common import ALGOS, ENV_IDS, RunConfig
+from .common import ALGOS, ENV_IDS, MULTI_AGENT_ID, RunConfig
 
 #: Top-level keys of a spec.
 SPEC_KEYS = ("name", "description", "trial", "grid", "search", "metric", "mode")
@@ -235,9 +235,9 @@ def _int(src: str, where: tuple, v: Any, low: int, high: int | None = None) -> i
 
 def read_spec(path: str | Path) -> dict[str, Any]:
     """The spec file as a mapping (YAML or JSON), with errors that name the file."""
-    from coalenv.config import _read_mapping
+    from coalenv.config import read_mapping
 
-    return _read_mapping(path, "sweep spec")
+    return read_mapping(path, "sweep spec")
 
 
 def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> Sweep:
@@ -440,7 +440,7 @@ def _trial(src: str, where: tuple, base: Mapping[str, Any], params: Mapping[str,
 
     t = dict(base)
     platoon = _check_keys(src, ("trial", "platoon"), t.pop("platoon"), [f.name for f in _fields(PlatoonConfig)])
-    from coalenv.env import EnvOptions
+    from coalenv.episode import EnvOptions
 
     env = _check_keys(src, ("trial", "env"), t.pop("env"), [f.name for f in _fields(EnvOptions)])
     for var, v in params.items():
@@ -462,7 +462,7 @@ def _trial(src: str, where: tuple, base: Mapping[str, Any], params: Mapping[str,
         near = difflib.get_close_matches(str(t["env_id"]), ENV_IDS, n=1)
         hint = f"; did you mean {near[0]!r}?" if near else ""
         raise ConfigError(f"{here}: env_id: expected one of {list(ENV_IDS)} but found {t['env_id']!r}{hint}")
-    if t["algo"] == "dqn" and t["env_id"] == "coalenv/PlatoonMA-v0":
+    if t["algo"] == "dqn" and t["env_id"] == MULTI_AGENT_ID:
         raise ConfigError(f"{here}: algo 'dqn' needs a Discrete action space; the multi-agent env is MultiBinary")
     if "timesteps" not in t:
         raise ConfigError(f"{src}: trial.timesteps: required (env steps of training per trial)")

@@ -84,12 +84,10 @@ def make_train_env(run: RunConfig, n_envs: int, seed: int):
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecMonitor
 
-    if run.env_id == "coalenv/PlatoonMA-v0":
-        import coalenv
-
+    if run.multi_agent:
         from .multiagent import ParallelEnvVecEnv
 
-        venv = ParallelEnvVecEnv(lambda: coalenv.parallel_env(**run.env_kwargs()), n_envs)
+        venv = ParallelEnvVecEnv(run.make_parallel_env, n_envs)
         venv.seed(seed)
         return VecMonitor(venv)
     return make_vec_env(run.env_id, n_envs=n_envs, seed=seed, env_kwargs=run.env_kwargs())
@@ -131,7 +129,7 @@ def train(
     """Train, checkpoint and save; returns the path of the final model."""
     cls = algo_class(algo)
     run = RunConfig.from_file(config, env_id)
-    if run.env_id == "coalenv/PlatoonMA-v0" and algo == "dqn":
+    if run.multi_agent and algo == "dqn":
         raise ValueError("algorithm 'dqn' needs a Discrete action space; the multi-agent env is MultiBinary per car")
     for name, v, low in (("timesteps", timesteps, 1), ("seed", seed, 0)):
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
@@ -244,7 +242,7 @@ def _sb3_buffer_name(ckpt: Path) -> Path:
 
 def _eval_callback(run: RunConfig, out: Path, eval_freq: int, slots: int, resume: bool):
     """EvalCallback on the fixed validation set; on resume it keeps the earlier history."""
-    if run.env_id == "coalenv/PlatoonMA-v0":
+    if run.multi_agent:
         return None  # the validation set is scored by `coalenv evaluate`
     import numpy as np
     from stable_baselines3.common.callbacks import EvalCallback

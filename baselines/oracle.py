@@ -2,8 +2,9 @@
 
 At every decision it tries each certified topology (or each sequence of
 ``depth`` topologies) for the next period(s), then follows a base policy (the
-LMI switcher) to the end of the episode, all with the exact closed-form
-period jump, and picks the first topology of the cheapest plan. It needs
+LMI switcher) to the end of the episode, all plans at once as rows of the
+simulation core (`coalenv.core`: closed-form period jump, the env's
+divergence rule), and picks the first topology of the cheapest plan. It needs
 the true state, so it reads a privileged observation (``observe="true"``):
 it is the reference upper bound, not a deployable controller.
 """
@@ -15,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from coalenv.simulation import EnvModel
+from coalenv.core import PlatoonCore
+from coalenv.episode import EnvOptions
 from coalenv.switching import SwitchingRule
 
 from .policies import _Policy
@@ -34,6 +36,8 @@ class LookaheadOracle(_Policy):
         Periods searched exhaustively (``8^depth`` plans for the paper's platoon).
     worst_case :
         The base LMI switcher's worst-case method (see `LMISwitcher`).
+    options :
+        The env's options, for its divergence rule (defaults: `EnvOptions`).
     """
 
     def __init__(
@@ -44,6 +48,7 @@ class LookaheadOracle(_Policy):
         depth: int = 1,
         action_format: str = "discrete",
         worst_case: str = "auto",
+        options: EnvOptions | None = None,
     ) -> None:
         super().__init__(table.config, layout, action_format)
         if not layout.privileged:
@@ -53,15 +58,16 @@ class LookaheadOracle(_Policy):
         self.table = table
         self.depth = depth
         self.horizon_steps = int(horizon_steps)
-        self.model = EnvModel.for_table(table)
+        self.options = options if options is not None else EnvOptions()
         self.rule = SwitchingRule(table, worst_case)
         self.masks = [int(m) for m in self.rule.masks]
+        self._cores: dict[int, PlatoonCore] = {}
 
     @classmethod
     def from_env(cls, env: Any, depth: int = 1, worst_case: str = "auto") -> LookaheadOracle:
         table, layout, fmt = cls._env_parts(env)
         base = getattr(env, "unwrapped", env)
-        return cls(table, layout, base.horizon_steps, depth, fmt, worst_case)
+        return cls(table, layout, base.horizon_steps, depth, fmt, worst_case, getattr(base, "options", None))
 
     def _decide(self, f: dict[str, np.ndarray], i: int) -> int:
         cfg = self.config
@@ -74,26 +80,47 @@ class LookaheadOracle(_Policy):
         if periods_left == 0:
             return int(f["topology"][i])
         d = min(self.depth, periods_left)
-        best, best_cost = int(f["topology"][i]), np.inf  # if every plan diverges, stay
-        for plan in itertools.product(self.masks, repeat=d):
-            cost = self._plan_cost(xi, rho, plan, periods_left)
-            if cost < best_cost:
-                best, best_cost = plan[0], cost
-        return int(best)
+        plans = list(itertools.product(self.masks, repeat=d))
+        costs = self._plan_costs(xi, rho, int(f["topology"][i]), k, plans, periods_left)
+        j = int(np.argmin(costs))
+        # if every plan is not finite, stay
+        return int(plans[j][0]) if np.isfinite(costs[j]) else int(f["topology"][i])
 
-    def _plan_cost(self, xi: np.ndarray, rho: float, plan: tuple[int, ...], periods: int) -> float:
-        """Cost of following ``plan`` and then the LMI switcher for ``periods`` periods in all."""
-        m = self.model
-        nx, nu = self.config.n_x, self.config.n_u
-        total = 0.0
-        current = plan[0]
+    def _plan_costs(self, xi, rho: float, current: int, k: int, plans: list[tuple[int, ...]], periods: int):
+        """Cost of following each plan and then the LMI switcher for ``periods`` periods in all."""
+        n = len(plans)
+        core = self._cores.get(n)
+        if core is None:
+            o = self.options
+            core = self._cores[n] = PlatoonCore(
+                self.table,
+                n,
+                horizon_steps=self.horizon_steps,
+                diverge_bound=o.diverge_bound,
+                diverge_penalty=o.diverge_penalty,
+            )
+        cfg = self.config
+        nx, nu = cfg.n_x, cfg.n_u
+        core.reset(None, xi[:nx], xi[:nx] + xi[nx + nu :], u0=xi[nx : nx + nu], rho0=rho, topology=current, k=k)
+        total = np.zeros(n)
+        live = np.ones(n, dtype=bool)
+        plan_arr = np.array(plans, dtype=np.int64)
         for j in range(periods):
-            if j < len(plan):
-                current = plan[j]
+            rows = np.flatnonzero(live)
+            if not rows.size:
+                break
+            if j < plan_arr.shape[1]:
+                masks = plan_arr[rows, j]
             else:
-                xhat = xi[:nx] + xi[nx + nu :]
-                current = self.rule.choose(xhat, xi[nx : nx + nu], rho, current)
-            xi, jx, je = m.jump(xi, current)
-            total += jx + je + m.link_cost_period[current]
-            rho = m.rho_a[current] * rho + m.rho_b[current]
+                xhat = core.xhat(rows)
+                u = core.xi[rows, nx : nx + nu]
+                masks = np.array(
+                    [
+                        self.rule.choose(xhat[q], u[q], float(core.rho[r]), int(core.topology[r]))
+                        for q, r in enumerate(rows)
+                    ]
+                )
+            res = core.advance(masks, rows=rows)
+            total[rows] += res.total
+            live[rows] = ~(res.diverged | res.truncated)
         return total

@@ -65,7 +65,7 @@ def main() -> None:
     if args.shielded_timesteps:
         plan.append(("ppo", "coalenv/PlatoonShielded-v0", args.shielded_timesteps))
     if args.ma_timesteps:
-        plan.append(("ppo", "coalenv/PlatoonMA-v0", args.ma_timesteps))
+        plan.append(("ppo", "coalenv/PlatoonMA-v1", args.ma_timesteps))
     train_info: dict[str, dict] = {}
     for algo, env_id, steps in plan:
         for seed in args.seeds:

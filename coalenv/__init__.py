@@ -25,7 +25,8 @@ __version__ = "0.1.0"
 
 
 def _register() -> None:
-    """Register ``coalenv/Platoon-v0`` with Gymnasium and PettingZoo (safe to repeat)."""
+    """Register ``coalenv/Platoon-v0`` and ``coalenv/PlatoonShielded-v0`` with Gymnasium and
+    ``coalenv/PlatoonMA-v1`` (the PettingZoo env) with PettingZoo (safe to repeat)."""
     import gymnasium as gym
 
     if "coalenv/Platoon-v0" not in gym.registry:
@@ -40,8 +41,8 @@ def _register() -> None:
     try:  # PettingZoo >= 1.25 has a registry of its own
         import pettingzoo
 
-        if hasattr(pettingzoo, "parallel_registry") and "coalenv/Platoon-v0" not in pettingzoo.parallel_registry:
-            pettingzoo.register("parallel", "coalenv/Platoon-v0", entry_point="coalenv.parallel:PlatoonParallelEnv")
+        if hasattr(pettingzoo, "parallel_registry") and "coalenv/PlatoonMA-v1" not in pettingzoo.parallel_registry:
+            pettingzoo.register("parallel", "coalenv/PlatoonMA-v1", entry_point="coalenv.parallel:PlatoonParallelEnv")
     except ImportError:  # pragma: no cover - pettingzoo is a core dependency
         pass
 
@@ -50,7 +51,8 @@ _register()
 
 
 def parallel_env(config: PlatoonConfig | None = None, **kwargs):
-    """The PettingZoo ``ParallelEnv`` in which every car asks for its own links."""
+    """The PettingZoo ``ParallelEnv`` in which every car asks for its own links
+    (also ``pettingzoo.make("parallel", "coalenv/PlatoonMA-v1", ...)``)."""
     from .parallel import PlatoonParallelEnv
 
     return PlatoonParallelEnv(config=config, **kwargs)

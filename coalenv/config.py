@@ -11,7 +11,6 @@ ones.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -32,6 +31,14 @@ PAPER_ACCEL_ERROR = 10.0
 
 class ConfigError(ValueError):
     """A configuration value is out of its valid range or unknown."""
+
+
+class UnknownKeyError(ConfigError, TypeError):
+    """An unknown configuration key or keyword argument.
+
+    A `TypeError`, as Python raises for an unexpected keyword argument (the
+    convention that clients such as TorchRL probe for), and a `ConfigError`.
+    """
 
 
 def _finite(name: str, value: Any) -> float:
@@ -81,11 +88,13 @@ def _as_tuple(name: str, value: Any, length: int | None = None, what: str = "val
     return out
 
 
-def _check_keys(cls: type, data: Mapping[str, Any]) -> None:
-    valid = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(data) - set(valid))
+def check_keys(cls: type, data: Mapping[str, Any], extra: Sequence[str] = ()) -> None:
+    """Raise `UnknownKeyError` (a `TypeError`) naming every key of ``data`` that is not a field of ``cls``."""
+    valid = [f.name for f in dataclasses.fields(cls)] + list(extra)
+    unknown = sorted(set(data) - set(valid), key=str)
     if unknown:
-        raise ConfigError(f"{cls.__name__}: unknown key(s) {unknown}; valid keys are {valid}")
+        said = "; ".join(f"unexpected keyword argument {k!r}" for k in unknown)
+        raise UnknownKeyError(f"{cls.__name__}: unknown key(s) {unknown}; valid keys are {valid} ({said})")
 
 
 def chain_links(n_cars: int) -> tuple[tuple[int, int], ...]:
@@ -211,7 +220,7 @@ class PlatoonConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PlatoonConfig:
-        _check_keys(cls, data)
+        check_keys(cls, data)
         d = dict(data)
         if "links" in d and d["links"] is not None:
             d["links"] = tuple(tuple(p) for p in d["links"])
@@ -224,7 +233,7 @@ class PlatoonConfig:
     @classmethod
     def from_file(cls, path: str | Path) -> PlatoonConfig:
         """Read a config from a ``.json``, ``.yml`` or ``.yaml`` file."""
-        return cls.from_dict(_read_mapping(path, "PlatoonConfig"))
+        return cls.from_dict(read_mapping(path, "PlatoonConfig"))
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -314,14 +323,14 @@ class DesignOptions:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> DesignOptions:
-        _check_keys(cls, data)
+        check_keys(cls, data)
         return cls(**data)
 
 
 CONFIG_SUFFIXES = (".json", ".yml", ".yaml")
 
 
-def _read_mapping(path: str | Path, what: str) -> dict[str, Any]:
+def read_mapping(path: str | Path, what: str) -> dict[str, Any]:
     p = Path(path)
     if p.suffix not in CONFIG_SUFFIXES:
         raise ConfigError(f"{path}: expected a file ending in one of {CONFIG_SUFFIXES}")
@@ -363,20 +372,3 @@ DESIGN_FIELDS = (
     "observer_p_block",
     "omega_bound_input",
 )
-
-
-def fingerprint(config: PlatoonConfig, options: DesignOptions) -> str:
-    """A hash of everything that changes a designed gain table."""
-    from .lmi import DEFAULT_SETTINGS, FALLBACK_SETTINGS, STAGE_SETTINGS
-
-    cfg = config.to_dict()
-    payload = {
-        "solver": {"clarabel": DEFAULT_SETTINGS, "stages": STAGE_SETTINGS, "fallbacks": list(FALLBACK_SETTINGS)},
-        "design_version": DESIGN_VERSION,
-        "config": {k: cfg[k] for k in DESIGN_FIELDS},
-        # only the acceleration bound enters E ω (no car depends on another's Δd, Δv)
-        "omega_bound_state_used": cfg["omega_bound_state"][2],
-        "options": options.solver_dict(),
-    }
-    text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:32]

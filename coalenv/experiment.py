@@ -15,13 +15,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .closedloop import cost_weights, masked_plant, period_jumps, rho_after, simulate_steps
-from .config import PAPER_ACCEL_ERROR, PAPER_X0, PlatoonConfig
+from .config import PlatoonConfig
+from .core import PlatoonCore
+from .episode import paper_initial_condition
 from .gains import GainTable
-from .model import observer_matrix, plant
+from .model import observer_matrix
 from .switching import SwitchingRule
 from .topology import check_mask, n_links_on, n_topologies
-from .topology import masks as topology_masks
 
 #: The paper's table (section 6) and the settling time it reports.
 PAPER_RESULTS = {
@@ -33,17 +33,6 @@ PAPER_RESULTS = {
 PAPER_HORIZON_S = 20.0
 
 Chooser = Callable[[int, np.ndarray, np.ndarray, float, int], int]
-
-
-def paper_initial_condition(config: PlatoonConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``(x0, xhat0)``: the paper's state and the 10 m/s² error on every ``a_i``."""
-    config = config or PlatoonConfig.paper()
-    if config.n_cars != 4:
-        raise ValueError(f"the paper's initial condition is for N = 4 but found N = {config.n_cars}")
-    x0 = np.array(PAPER_X0, dtype=float).reshape(-1)
-    e0 = np.zeros(12)
-    e0[2::3] = PAPER_ACCEL_ERROR
-    return x0, x0 + e0
 
 
 @dataclass
@@ -104,6 +93,31 @@ def _positive_int(name: str, value) -> int:
     return int(value)
 
 
+def _core_at(table: GainTable, horizon_steps: int, x0, xhat0, u0, rho0, initial_topology) -> PlatoonCore:
+    """A one-row core at the run's start: no divergence rule (the paper's runs are finite)."""
+    x, xhat, u, rho, top = _initial_state(table.config, x0, xhat0, u0, rho0, initial_topology)
+    core = PlatoonCore(table, 1, horizon_steps=horizon_steps)
+    core.reset(0, x, xhat, u0=u, rho0=rho, topology=top)
+    return core
+
+
+def _choose(chooser: Chooser, core: PlatoonCore, table: GainTable) -> int:
+    """Ask the chooser for a topology from what the agents know; it must be certified."""
+    cfg = table.config
+    nx, nu = cfg.n_x, cfg.n_u
+    mask = int(
+        chooser(
+            int(core.k[0]),
+            core.xhat(0).copy(),
+            core.xi[0, nx : nx + nu].copy(),
+            float(core.rho[0]),
+            int(core.topology[0]),
+        )
+    )
+    table[mask]  # a dropped topology raises with the reason
+    return mask
+
+
 def run_closed_loop(
     table: GainTable,
     chooser: Chooser,
@@ -118,44 +132,34 @@ def run_closed_loop(
 
     ``chooser(k, xhat, u, rho, current) -> mask`` sees only what the agents
     know.  ``rho0`` defaults to ``(x̂0 - x0)ᵀ 𝐏 (x̂0 - x0)``: the agents are
-    told the size of the initial error, not its value.
+    told the size of the initial error, not its value. The loop runs plant
+    step by plant step on the simulation core (`coalenv.core`), recording the
+    trajectory.
     """
     cfg = table.config
-    p = plant(cfg)
-    wx, we = cost_weights(cfg)
     horizon_steps = _positive_int("horizon_steps", horizon_steps)
-    x, xhat, u, rho, current = _initial_state(cfg, x0, xhat0, u0, rho0, initial_topology)
+    core = _core_at(table, horizon_steps, x0, xhat0, u0, rho0, initial_topology)
     T = cfg.period_steps
-    xs, us, es, rhos, tops = [], [], [], [], []
+    nx, nu = cfg.n_x, cfg.n_u
+    trajs, rhos, tops = [], [], []
     jx = je = comm = 0.0
-    k = 0
-    while k < horizon_steps:
-        current = int(chooser(k, xhat.copy(), u.copy(), rho, current))
-        g = table[current]
-        mk = topology_masks(current, cfg)
-        a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
-        steps = min(T, horizon_steps - k)
-        out = simulate_steps(p, a_lam, b_lam, g.Kx, g.Ku, g.L, x, u, xhat, steps, wx, we, record=True)
-        xs.append(out["X"])
-        us.append(out["U"])
-        es.append(out["E"])
-        r = rho
-        for _ in range(steps):
-            rhos.append(r)
-            r = g.beta * r + g.sigma
-        rho = r
-        jx += out["J_x"]
-        je += out["J_e"]
-        comm += cfg.link_cost * n_links_on(current) * steps
+    while core.k[0] < horizon_steps:
+        current = _choose(chooser, core, table)
+        steps = min(T, horizon_steps - int(core.k[0]))
+        res = core.advance(current, steps=steps, record=True)
+        trajs.append(res.trajectory[0])
+        rhos.append(res.rho_steps[0])
+        jx += float(res.J_x[0])
+        je += float(res.J_e[0])
+        comm += float(res.comm[0])
         tops.append(current)
-        x, u, xhat = out["x"], out["u"], out["xhat"]
-        k += steps
+    xi = np.vstack(trajs)
     return Trajectory(
         t=np.arange(horizon_steps) * cfg.ts,
-        X=np.vstack(xs),
-        U=np.vstack(us),
-        E=np.vstack(es),
-        rho=np.array(rhos),
+        X=xi[:, :nx],
+        U=xi[:, nx : nx + nu],
+        E=xi[:, nx + nu :],
+        rho=np.concatenate(rhos),
         topologies=tops,
         J_x=jx,
         J_e=je,
@@ -182,24 +186,17 @@ def run_periods(
     """
     cfg = table.config
     n_periods = _positive_int("n_periods", n_periods)
-    x, xhat, u, rho, current = _initial_state(cfg, x0, xhat0, u0, rho0, initial_topology)
-    jumps = period_jumps(table)
-    xi = np.concatenate([x, u, xhat - x])
-    nx, nu = cfg.n_x, cfg.n_u
-    T = cfg.period_steps
+    core = _core_at(table, n_periods * cfg.period_steps, x0, xhat0, u0, rho0, initial_topology)
     jx = je = comm = 0.0
     tops = []
-    for i in range(n_periods):
-        xhat = xi[:nx] + xi[nx + nu :]
-        current = int(chooser(i * T, xhat, xi[nx : nx + nu].copy(), rho, current))
-        xi, dx, de = jumps[current].step(xi)
-        g = table[current]
-        rho = rho_after(rho, g.beta, g.sigma, T)
-        jx += dx
-        je += de
-        comm += cfg.link_cost * n_links_on(current) * T
+    for _ in range(n_periods):
+        current = _choose(chooser, core, table)
+        res = core.advance_one(current)
+        jx += res.J_x
+        je += res.J_e
+        comm += res.comm
         tops.append(current)
-    return {"J_x": jx, "J_e": je, "comm": comm, "topologies": tops, "xi": xi}
+    return {"J_x": jx, "J_e": je, "comm": comm, "topologies": tops, "xi": core.xi[0].copy()}
 
 
 def fixed_chooser(mask: int) -> Chooser:

@@ -9,6 +9,7 @@ checks the fingerprint and re-verifies every topology in numpy.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -20,13 +21,30 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import DesignOptions, PlatoonConfig, fingerprint
+from .config import DESIGN_FIELDS, DESIGN_VERSION, DesignOptions, PlatoonConfig
 from .design import DesignError, TopologyGains, VerificationError, design_all, verify_topology
 from .topology import n_links_on, n_topologies, paper_name
 
 FORMAT_VERSION = 1
 SHIPPED_PATH = Path(__file__).with_name("data") / "paper_gains.npz"
 _ARRAYS = ("Kx", "Ku", "L", "P", "Pz")
+
+
+def fingerprint(config: PlatoonConfig, options: DesignOptions) -> str:
+    """A hash of everything that changes a designed gain table."""
+    from .lmi import DEFAULT_SETTINGS, FALLBACK_SETTINGS, STAGE_SETTINGS
+
+    cfg = config.to_dict()
+    payload = {
+        "solver": {"clarabel": DEFAULT_SETTINGS, "stages": STAGE_SETTINGS, "fallbacks": list(FALLBACK_SETTINGS)},
+        "design_version": DESIGN_VERSION,
+        "config": {k: cfg[k] for k in DESIGN_FIELDS},
+        # only the acceleration bound enters E ω (no car depends on another's Δd, Δv)
+        "omega_bound_state_used": cfg["omega_bound_state"][2],
+        "options": options.solver_dict(),
+    }
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
 class GainTableError(ValueError):

@@ -1,14 +1,13 @@
 """PettingZoo ``ParallelEnv``: every car asks for its own links.
 
-Built on `PlatoonEnv` (same dynamics, gains, disturbances and episode), with
-the topology assembled from the cars' requests: a link is on when both of
-its cars ask for it (``link_rule="both"``, default) or when either does
-(``"either"``).
+A thin adapter over the simulation core (`coalenv.core`, one row) with the
+dynamics, gains, disturbances and episode of `PlatoonEnv`; the topology is
+assembled from the cars' requests: a link is on when both of its cars ask
+for it (``link_rule="both"``, default) or when either does (``"either"``).
 """
 
 from __future__ import annotations
 
-import functools
 import math
 import warnings
 from typing import Any
@@ -18,7 +17,16 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from .config import PlatoonConfig
-from .env import EnvOptions, PlatoonEnv
+from .env import PlatoonEnv
+from .episode import (
+    EnvOptions,
+    certificate_bounds,
+    check_reset_options,
+    disturbance_for,
+    make_core,
+    sample_initial_state,
+    step_info,
+)
 from .gains import GainTable
 from .observation import RHO_SCALE, U_SCALE, X_SCALE
 
@@ -31,9 +39,11 @@ class PlatoonParallelEnv(ParallelEnv):
 
     ## Action Space
 
-    ``MultiBinary(D)`` per car, ``D`` the largest number of links at one car
-    (2 on the chain): entry ``j`` asks for the car's ``j``-th link in the order
-    of ``config.links``; entries beyond the car's own links are ignored.
+    ``MultiDiscrete([2] * D)`` per car, ``D`` the largest number of links at
+    one car (2 on the chain): entry ``j`` (0 or 1) asks for the car's ``j``-th
+    link in the order of ``config.links``; entries beyond the car's own links
+    are ignored. Every element the space's ``contains`` accepts is valid
+    (integer arrays or lists).
 
     ## Observation Space
 
@@ -58,12 +68,22 @@ class PlatoonParallelEnv(ParallelEnv):
 
     As `coalenv.env.PlatoonEnv`; all agents end together.
 
+    ## Infos and state
+
+    Every car gets its own info dict, with `PlatoonEnv`'s flat keys (the
+    team's costs ``cost_J_x`` ... ``cost_total``, ``topology``, ``coalition``,
+    ``rho``, ...) plus ``own_cost`` (the car's own stage cost over the
+    period, unscaled), the same keys at reset and step. ``state()`` is
+    Platoon-v0's observation, in ``state_space``.
+
     ## Version History
 
+    * v1: per-car actions ``MultiDiscrete([2] * D)`` (was ``MultiBinary(D)``);
+      flat per-car infos; ``state_space``.
     * v0: initial version (coalenv 0.1).
     """
 
-    metadata = {"name": "coalenv_platoon_v0", "render_modes": ["rgb_array", "human"], "is_parallelizable": True}
+    metadata = {"name": "coalenv_platoon_v1", "render_modes": ["rgb_array", "human"], "is_parallelizable": True}
 
     def __init__(
         self,
@@ -80,13 +100,19 @@ class PlatoonParallelEnv(ParallelEnv):
         if reward not in REWARDS:
             raise ValueError(f"reward: expected one of {REWARDS} but found {reward!r}")
         kwargs["action_format"] = "discrete"
-        self._env = PlatoonEnv(config=config, options=options, gain_table=gain_table, render_mode=render_mode, **kwargs)
+        # the single-agent env gives the validated options, the global observation and its space
+        self._global = PlatoonEnv(config=config, options=options, gain_table=gain_table, **kwargs)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode: expected one of {self.metadata['render_modes']} but found {render_mode!r}")
         self.render_mode = render_mode
-        self.config = self._env.config
-        self.gain_table = self._env.gain_table
+        g = self._global
+        self.config = cfg = g.config
+        self.options = g.options
+        self.gain_table = g.gain_table
+        self.horizon_steps = g.horizon_steps
+        self.n_topologies = g.n_topologies
         self.link_rule = link_rule
         self.reward_mode = reward
-        cfg = self.config
         n = cfg.n_cars
         self.possible_agents = [f"car_{i}" for i in range(1, n + 1)]
         self.agents: list[str] = []
@@ -97,32 +123,37 @@ class PlatoonParallelEnv(ParallelEnv):
         for k, (a, b) in enumerate(cfg.links):
             self._slots.append(((a - 1, self._own_links[a - 1].index(k)), (b - 1, self._own_links[b - 1].index(k))))
         self._slot_list = [(1 << k, sa, sb) for k, (sa, sb) in enumerate(self._slots)]
+        self.model = g.model
         self._build_observation_maps()
-        self._env.replace_observation_map(self._maps)
-        m = self._env.model
-        owner = m.owner
-        self._car_weights = [np.where(owner == i, m.stage_weights, 0.0) for i in range(n)]
+        self.core = make_core(self.gain_table, self.options, 1, readout=self._maps)
         self._own_link_count = np.array(
-            [[sum(mask >> k & 1 for k in own) for own in self._own_links] for mask in range(self._env.n_topologies)],
+            [[sum(mask >> k & 1 for k in own) for own in self._own_links] for mask in range(self.n_topologies)],
             dtype=float,
         )
+        self._valid = self.model.valid.tolist()
+        self._rule = None
+        self.np_random = np.random.default_rng()
+        obs_space = spaces.Box(self._obs_low, self._obs_high, dtype=np.float64)
+        act_space = spaces.MultiDiscrete([2] * self.max_degree)
+        # one space object per agent, as PettingZoo expects
+        self.observation_spaces = {a: obs_space for a in self.possible_agents}
+        self.action_spaces = {a: act_space for a in self.possible_agents}
+        self.state_space = g.observation_space
+        self.topology_history: list[int] = []
+        """Topologies applied in this episode, one per step."""
+        self._render_view = _RenderView(self)
 
     # ------------------------------------------------------------ spaces
-    @functools.cache  # noqa: B019 - one space object per agent, as PettingZoo expects
     def observation_space(self, agent: str) -> spaces.Box:
-        self._agent_index(agent)
-        return spaces.Box(self._obs_low, self._obs_high, dtype=np.float64)
+        return self.observation_spaces[self._agent(agent)]
 
-    @functools.cache  # noqa: B019
-    def action_space(self, agent: str) -> spaces.MultiBinary:
-        self._agent_index(agent)
-        return spaces.MultiBinary(self.max_degree)
+    def action_space(self, agent: str) -> spaces.MultiDiscrete:
+        return self.action_spaces[self._agent(agent)]
 
-    def _agent_index(self, agent: str) -> int:
-        try:
-            return self.possible_agents.index(agent)
-        except ValueError:
-            raise KeyError(f"agent: expected one of {self.possible_agents} but found {agent!r}") from None
+    def _agent(self, agent: str) -> str:
+        if agent not in self.observation_spaces:
+            raise KeyError(f"agent: expected one of {self.possible_agents} but found {agent!r}")
+        return agent
 
     def _build_observation_maps(self) -> None:
         """Per topology, the linear map ξ -> every car's observation (N, d), plus constants."""
@@ -131,15 +162,12 @@ class PlatoonParallelEnv(ParallelEnv):
         nxi = 2 * nx + nu
         d = 4 + 3 + 4 * n + n + n + self.max_degree
         self.obs_size = d
-        env = self._env
-        m_all = env.n_topologies
+        m_all = self.n_topologies
         maps = np.zeros((m_all, nxi, n * d))
         const = np.zeros((m_all, n, d))
         for mask in range(m_all):
             lab = np.zeros(n, dtype=int)
-            for ci, group in enumerate(env.model.coalitions[mask]):
-                for car in group:
-                    lab[car - 1] = ci
+            lab[:] = self.model.labels[mask]
             for i in range(n):
                 base = i * d
 
@@ -159,7 +187,7 @@ class PlatoonParallelEnv(ParallelEnv):
                     const[mask, i, 7 + 6 * n + slot] = float(mask >> k & 1)
         self._maps = maps
         self._const = const
-        b = env.options.diverge_bound
+        b = self.options.diverge_bound
         low = np.zeros(d)
         high = np.ones(d)
         xs = [*range(0, 3), *range(7, 7 + 4 * n)]
@@ -168,24 +196,22 @@ class PlatoonParallelEnv(ParallelEnv):
             lim = b * U_SCALE if is_u else 2 * b * X_SCALE
             low[c], high[c] = -lim, lim
         low[3], high[3] = -b * U_SCALE, b * U_SCALE
-        box = env.observation_space
-        sl = env.observation_layout.slices
+        box = self._global.observation_space
+        sl = self._global.observation_layout.slices
         low[4], high[4] = box.low[sl["rho"]][0], box.high[sl["rho"]][0]
         low[5], high[5] = box.low[sl["log_rho"]][0], box.high[sl["log_rho"]][0]
         high[6] = box.high[sl["time"]][0]
         self._obs_low, self._obs_high = low, high
 
     # ------------------------------------------------------------- helpers
-    def _observations(self, linear: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Every car's observation; ``linear`` is ``ξ @ maps[mask]`` when the step computed it."""
-        env = self._env
-        mask = env._topology
-        if linear is None:
-            linear = env._xi @ self._maps[mask]
+    def _observations(self, linear: np.ndarray) -> dict[str, np.ndarray]:
+        """Every car's observation from the readout ``ξ @ maps[mask]`` of the current state."""
+        c = self.core
+        mask = int(c.topology[0])
         o = linear.reshape(self.config.n_cars, self.obs_size)
         o += self._const[mask]
-        rho = env._rho
-        o[:, 4:7] = (rho * RHO_SCALE, math.log(rho + 1e-12) / 16.0, env._k / env.horizon_steps)
+        rho = float(c.rho[0])
+        o[:, 4:7] = (rho * RHO_SCALE, math.log(rho + 1e-12) / 16.0, int(c.k[0]) / self.horizon_steps)
         return dict(zip(self.possible_agents, o))
 
     def topology_of(self, actions: dict[str, Any]) -> int:
@@ -208,10 +234,9 @@ class PlatoonParallelEnv(ParallelEnv):
             r.append(x)
         if not ok:
             for agent, row in zip(self.possible_agents, rows):
-                a = np.asarray(row)
-                if a.shape != (d,) or not np.all((a == 0) | (a == 1)):
+                if not self.action_spaces[agent].contains(row):
                     raise ValueError(
-                        f"actions[{agent!r}]: expected an element of {self.action_space(agent)} but found {row!r}"
+                        f"actions[{agent!r}]: expected an element of {self.action_spaces[agent]} but found {row!r}"
                     )
             r = [np.asarray(row).astype(int).tolist() for row in rows]
         mask = 0
@@ -227,6 +252,8 @@ class PlatoonParallelEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self.np_random = np.random.default_rng(seed)
         if options:
             known = {"initial_state", "initial_estimate"}
             unknown = sorted(set(options) - known)
@@ -234,58 +261,127 @@ class PlatoonParallelEnv(ParallelEnv):
                 # PettingZoo's API test passes arbitrary options; warn rather than fail
                 warnings.warn(f"reset options: ignoring unknown key(s) {unknown}; valid: {sorted(known)}", stacklevel=2)
             options = {k: v for k, v in options.items() if k in known}
-        _, info = self._env.reset(seed=seed, options=options)
+        given = check_reset_options(options, self.config)
+        x0, xhat0 = given if given is not None else sample_initial_state(self.np_random, self.config, self.options)
+        c = self.core
+        c.reset(0, x0, xhat0)
         self.agents = list(self.possible_agents)
-        return self._observations(), {a: dict(info) for a in self.agents}
+        self.topology_history = []
+        top, rho = int(c.topology[0]), float(c.rho[0])
+        cert = (self._certificate_bounds(), True) if self.options.info_certificate else None
+        zeros = np.zeros(self.config.n_cars)
+        return self._observations(c.read(0)[0]), self._infos(
+            step_info(self.model.labels, top, rho, certificate=cert), zeros
+        )
+
+    def _infos(self, shared: dict[str, Any], own: np.ndarray) -> dict[str, dict[str, Any]]:
+        """One info dict per car: the team's keys and the car's own cost."""
+        return {a: {**shared, "own_cost": float(own[i])} for i, a in enumerate(self.agents)}
+
+    def _certificate_bounds(self) -> np.ndarray:
+        from .switching import SwitchingRule
+
+        if self._rule is None:
+            self._rule = SwitchingRule(self.gain_table, self.options.worst_case)
+        c = self.core
+        nx, nu = self.config.n_x, self.config.n_u
+        return certificate_bounds(self._rule, self.n_topologies, c.xhat(0), c.xi[0, nx : nx + nu], float(c.rho[0]))
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called after the episode ended; call reset() first")
         mask = self.topology_of(actions)
-        env = self._env
-        mask, requested = env._applied(mask)
-        xi0 = env._xi
-        linear, reward, term, trunc, info = env._advance(mask)
-        if requested is not None:
-            info["action_replaced"] = True
-            info["requested_topology"] = requested
-        obs = self._observations(linear)
+        c = self.core
+        requested = None
+        if not self._valid[mask]:
+            if self.options.uncertified_action != "keep":
+                raise ValueError(
+                    f"actions: topology {mask} was dropped by the design ({self.gain_table.dropped.get(mask, '?')}); "
+                    "uncertified_action='keep' applies the current topology instead"
+                )
+            mask, requested = int(c.topology[0]), mask
+        cert = None
+        if self.options.info_certificate:
+            r = self._certificate_bounds()
+            cert = (r, bool(r[mask] <= r[c.topology[0]]))
+        dist = None
+        if self.options.disturbed:
+            dist = disturbance_for([self.np_random], self.config, self.options, c.k[:1])
+        res = c.advance_one(mask, dist, car_costs=True)
+        obs = self._observations(res.outputs)
+        self.topology_history.append(mask)
         agents = self.agents
+        link_half = 0.5 * self.config.link_cost * self.config.period_steps * self._own_link_count[mask]
+        # the divergence penalty is shared equally and charges no link cost
+        own = res.car_costs + (0.0 if res.diverged else link_half)
+        scale = self.options.reward_scale
         if self.reward_mode == "team":
-            rewards = dict.fromkeys(agents, reward)
+            rewards = dict.fromkeys(agents, -res.total / scale)
         else:
-            rewards = self._local_rewards(xi0, mask, info)
-        terms = dict.fromkeys(agents, term)
-        truncs = dict.fromkeys(agents, trunc)
-        infos = dict.fromkeys(agents, info)  # one info dict, shared by every car
-        if term or trunc:
+            rewards = {a: -float(own[i]) / scale for i, a in enumerate(agents)}
+        terms = dict.fromkeys(agents, res.diverged)
+        truncs = dict.fromkeys(agents, res.truncated)
+        shared = step_info(
+            self.model.labels, mask, res.rho, (res.J_x, res.J_e, res.comm, res.total), res.diverged, requested, cert
+        )
+        infos = self._infos(shared, own)
+        if res.diverged or res.truncated:
             self.agents = []
         return obs, rewards, terms, truncs, infos
 
-    def _local_rewards(self, xi0: np.ndarray, mask: int, info: dict) -> dict[str, float]:
-        """Own stage cost over the period + half of each own link's cost, scaled."""
-        env = self._env
-        cfg = self.config
-        scale = env.options.reward_scale
-        if info["diverged"]:
-            share = info["cost"]["total"] / cfg.n_cars
-            return {a: -share / scale for a in self.agents}
-        m = env.model
-        if env._fast:
-            own = np.einsum("i,cij,j->c", xi0, m.gram_car[mask], xi0)
-        else:
-            # the disturbed period was already drawn and run by env.step; the per-car split of
-            # its stage cost is recorded there
-            own = env._last_car_costs
-        link_half = 0.5 * cfg.link_cost * cfg.period_steps * self._own_link_count[mask]
-        return {a: -float(own[i] + link_half[i]) / scale for i, a in enumerate(self.agents)}
-
     def render(self):
-        return self._env.render()
+        if self.render_mode is None:
+            warnings.warn(
+                "render() called without a render_mode; pass render_mode='rgb_array' or 'human'", stacklevel=2
+            )
+            return None
+        from .render import render_platoon
+
+        return render_platoon(self._render_view, self.render_mode)
 
     def close(self) -> None:
-        self._env.close()
+        from .render import close_figure
+
+        close_figure(self._render_view)
 
     def state(self) -> np.ndarray:
-        """The global observation (Platoon-v0's)."""
-        return self._env._obs()
+        """The global observation: Platoon-v0's, in ``state_space``."""
+        c = self.core
+        lay = self._global.observation_layout
+        nx, nu = self.config.n_x, self.config.n_u
+        xi = c.xi[0]
+        return lay.encode(
+            c.xhat(0),
+            xi[nx : nx + nu],
+            float(c.rho[0]),
+            int(c.topology[0]),
+            int(c.k[0]),
+            x=xi[:nx] if lay.privileged else None,
+        )
+
+
+class _RenderView:
+    """What `coalenv.render` draws, for the PettingZoo env."""
+
+    def __init__(self, env: PlatoonParallelEnv) -> None:
+        self._env = env
+        self.config = env.config
+        self.model = env.model
+
+    @property
+    def topology_history(self) -> list[int]:
+        return self._env.topology_history
+
+    @property
+    def state(self) -> dict[str, Any]:
+        c = self._env.core
+        nx, nu = self.config.n_x, self.config.n_u
+        xi = c.xi[0]
+        return {
+            "x": xi[:nx].copy(),
+            "xhat": c.xhat(0).copy(),
+            "u": xi[nx : nx + nu].copy(),
+            "rho": float(c.rho[0]),
+            "topology": int(c.topology[0]),
+            "k": int(c.k[0]),
+        }

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from .topology import paper_name
 
+#: The figure of every env that rendered (dropped with the env).
+_FIGURES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 SPACING_M = 10.0  # drawn gap between consecutive cars at zero distance error
 
 
@@ -27,10 +31,10 @@ def render_platoon(env, mode: str):
     cfg = env.config
     st = env.state
     n = cfg.n_cars
-    fig = getattr(env, "_fig", None)
+    fig = _FIGURES.get(env)
     if fig is None:
         fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 3.6), gridspec_kw={"height_ratios": [2, 1]})
-        env._fig = fig
+        _FIGURES[env] = fig
     ax1, ax2 = fig.axes
     ax1.clear()
     ax2.clear()
@@ -59,7 +63,7 @@ def render_platoon(env, mode: str):
         f"t = {st['k'] * cfg.ts:.1f} s   topology {paper_name(st['topology'], cfg)}   ρ = {st['rho']:.3g}",
         fontsize=9,
     )
-    hist = env._history or [st["topology"]]
+    hist = env.topology_history or [st["topology"]]
     t = np.arange(len(hist) + 1) * cfg.period_steps * cfg.ts
     ax2.step(t, list(hist) + [hist[-1]], where="post", color="tab:blue")
     ax2.set_ylim(-0.5, env.n_topologies - 0.5)
@@ -75,9 +79,8 @@ def render_platoon(env, mode: str):
 
 
 def close_figure(env) -> None:
-    fig = getattr(env, "_fig", None)
+    fig = _FIGURES.pop(env, None)
     if fig is not None:
         import matplotlib.pyplot as plt
 
         plt.close(fig)
-        env._fig = None

@@ -20,7 +20,8 @@ class CertificateShield(gym.Wrapper):
     """Wrap a `PlatoonEnv`; unsafe topologies are replaced by the current one.
 
     ``info["shielded"]`` is True when the agent's choice was replaced, and
-    ``info["requested_topology"]`` is what it asked for.
+    ``info["requested_topology"]`` is what it asked for (both at reset too:
+    False and the current topology).
     """
 
     def __init__(self, env: gym.Env) -> None:
@@ -35,9 +36,14 @@ class CertificateShield(gym.Wrapper):
         r = base.certificate_bounds()
         return np.flatnonzero(r <= r[base.state["topology"]])
 
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        info["shielded"] = False
+        return obs, info
+
     def step(self, action: Any):
         base = self.env.unwrapped
-        requested = base._mask_of(action)
+        requested = base.topology_of(action)
         r = base.certificate_bounds()
         current = base.state["topology"]
         safe = bool(r[requested] <= r[current])

@@ -1,12 +1,9 @@
-"""Precomputed per-topology data and the batched period simulation behind the envs.
+"""Precomputed per-topology data of the simulation core (`coalenv.core`).
 
 `EnvModel` holds, for every certified topology, the closed-loop matrix 𝔸,
 its period power ``𝔸^T`` (transposed, for row-vector batches), the J_x / J_e
 Gramians, the per-car Gramians for local rewards, the affine ``ρ`` update
-over one period and the link cost.  `EnvModel.jump` moves one state a
-period in closed form; `steps_weighted` (one env) and `steps_batch` (many)
-move it step by step with the leader acceleration, process noise and
-measurement noise drawn by the caller.
+over one period, the link cost and every car's coalition.
 """
 
 from __future__ import annotations
@@ -61,6 +58,7 @@ class EnvModel:
     n_on: np.ndarray  # (M,) links on
     bits: np.ndarray  # (M, L) link bits
     coalitions: list  # per mask: tuple of tuples
+    labels: np.ndarray  # (M, N): every car's coalition, numbered 0.. by the coalition's first car
     gains_l: np.ndarray  # (M, nx, ny)
     b0: np.ndarray  # (nx,)
     stage_weights: np.ndarray  # (nξ,): diag of Q_Λ = diag(Q_x, R, Q_e)
@@ -122,6 +120,7 @@ class EnvModel:
             for car in range(n):
                 wc = np.where(owner == car, w_all, 0.0)
                 gram_car[mask, car] = PeriodJump.build(a, T, wc, np.zeros(nxi)).Gx
+            # ρ_T = a ρ + b: a = β^T, b = rho_after(0) (the loop keeps the per-step rounding)
             r_a, r_b = 1.0, 0.0
             for _ in range(T):
                 r_a, r_b = g.beta * r_a, g.beta * r_b + g.sigma
@@ -129,6 +128,11 @@ class EnvModel:
             beta[mask], sigma[mask] = g.beta, g.sigma
             gains_l[mask] = g.L
         n_on = np.array([n_links_on(m) for m in range(m_all)])
+        groups = [tuple(coalitions(m, cfg)) for m in range(m_all)]
+        labels = np.zeros((m_all, n), dtype=np.int64)
+        for mask, coal in enumerate(groups):
+            for c, members in enumerate(sorted(coal)):
+                labels[mask, [car - 1 for car in members]] = c
         bits = ((np.arange(m_all)[:, None] >> np.arange(cfg.n_links)) & 1).astype(np.float64)
         return cls(
             config=cfg,
@@ -145,7 +149,8 @@ class EnvModel:
             link_cost_period=cfg.link_cost * n_on * T,
             n_on=n_on,
             bits=bits,
-            coalitions=[tuple(coalitions(m, cfg)) for m in range(m_all)],
+            coalitions=groups,
+            labels=labels,
             gains_l=gains_l,
             b0=leader_input_column(cfg),
             stage_weights=w_all,
@@ -155,83 +160,3 @@ class EnvModel:
     @property
     def n_xi(self) -> int:
         return self.amat.shape[1]
-
-    # -------------------------------------------------------------- one env
-    def jump(self, xi: np.ndarray, mask: int) -> tuple[np.ndarray, float, float]:
-        """Closed-form period of one env: ``(ξ_T, J_x, J_e)``."""
-        g = self.gram[mask]
-        gx = g @ xi  # (2, nξ)
-        costs = gx @ xi
-        return xi @ self.phi_t[mask], float(costs[0]), float(costs[1])
-
-    def steps_weighted(
-        self,
-        xi: np.ndarray,
-        mask: int,
-        a0: np.ndarray,
-        w: np.ndarray | None,
-        v: np.ndarray | None,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """One period step by step with leader input ``a0 (T,)``, process noise ``w (T, nx)``
-        and measurement noise ``v (T, ny)`` (None = off).
-
-        Returns the final ``ξ`` and the stage cost summed per variable of ``ξ``
-        (shape ``(nξ,)``: its parts give J_x, J_e and every car's own cost).
-        """
-        cfg = self.config
-        nx, nu = cfg.n_x, cfg.n_u
-        a = self.amat[mask]
-        gl = self.gains_l[mask]
-        wvec = self.stage_weights
-        acc = np.zeros_like(xi)
-        xi = xi.copy()
-        for k in range(cfg.period_steps):
-            acc += wvec * xi * xi
-            nxt = a @ xi
-            if a0[k] != 0.0:
-                d = self.b0 * a0[k]
-                nxt[:nx] += d
-                nxt[nx + nu :] -= d
-            if w is not None:
-                nxt[:nx] += w[k]
-                nxt[nx + nu :] -= w[k]
-            if v is not None:
-                nxt[nx + nu :] += gl @ v[k]  # x̂ gets L v; u reacts one step later
-            xi = nxt
-        return xi, acc
-
-    # ------------------------------------------------------------- batches
-    def steps_batch(
-        self,
-        xis: np.ndarray,
-        masks_: np.ndarray,
-        a0: np.ndarray,
-        w: np.ndarray | None,
-        v: np.ndarray | None,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Step-by-step period for a batch: ``a0 (K, T)``, ``w (K, T, nx)``, ``v (K, T, ny)``."""
-        cfg = self.config
-        nx, nu = cfg.n_x, cfg.n_u
-        k_env = len(xis)
-        xis = xis.copy()
-        jx = np.zeros(k_env)
-        je = np.zeros(k_env)
-        groups = [(int(m), np.flatnonzero(masks_ == m)) for m in np.unique(masks_)]
-        for k in range(cfg.period_steps):
-            x = xis[:, :nx]
-            u = xis[:, nx : nx + nu]
-            e = xis[:, nx + nu :]
-            jx += cfg.q_x * np.einsum("ki,ki->k", x, x) + cfg.r * np.einsum("ki,ki->k", u, u)
-            je += cfg.q_e * np.einsum("ki,ki->k", e, e)
-            nxt = np.empty_like(xis)
-            for m, idx in groups:
-                nxt[idx] = xis[idx] @ self.amat[m].T
-                if v is not None:
-                    nxt[idx, nx + nu :] += v[idx, k] @ self.gains_l[m].T
-            d = a0[:, k, None] * self.b0[None, :]
-            if w is not None:
-                d = d + w[:, k]
-            nxt[:, :nx] += d
-            nxt[:, nx + nu :] -= d
-            xis = nxt
-        return xis, jx, je

@@ -19,7 +19,7 @@ from agents.train import latest_checkpoint, load_hyperparams, train  # noqa: E40
         ("a2c", "coalenv/Platoon-v0"),
         ("dqn", "coalenv/Platoon-v0"),
         ("ppo", "coalenv/PlatoonShielded-v0"),
-        ("ppo", "coalenv/PlatoonMA-v0"),
+        ("ppo", "coalenv/PlatoonMA-v1"),
     ],
 )
 def test_smoke_training_writes_the_run_folder(tmp_path, algo, env_id):

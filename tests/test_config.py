@@ -3,7 +3,8 @@ import math
 import pytest
 
 from coalenv import DesignOptions, PlatoonConfig
-from coalenv.config import ConfigError, chain_links, fingerprint
+from coalenv.config import ConfigError, chain_links
+from coalenv.gains import fingerprint
 
 
 def test_paper_defaults():

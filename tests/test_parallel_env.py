@@ -32,7 +32,7 @@ def test_link_rules():
     assert either.topology_of({**none, "car_1": np.array([1, 0])}) == 0b001
     with pytest.raises(ValueError, match="missing an action for car_3"):
         both.topology_of({k: v for k, v in acts.items() if k != "car_3"})
-    with pytest.raises(ValueError, match=r"actions\['car_1'\]: expected an element of MultiBinary\(2\)"):
+    with pytest.raises(ValueError, match=r"actions\['car_1'\]: expected an element of MultiDiscrete\(\[2 2\]\)"):
         both.topology_of({**acts, "car_1": np.array([2, 0])})
 
 
@@ -58,11 +58,10 @@ def test_observation_content_follows_the_coalition():
     env = coalenv.parallel_env()
     obs, _ = env.reset(seed=0)
     n = 4
-    st = env._env.state
     acts = {a: np.array([1, 1]) for a in env.agents}
     acts["car_3"] = np.array([1, 0])  # car 3 refuses link {3, 4}: coalitions {1,2,3}, {4}
     obs, *_ = env.step(acts)
-    st = env._env.state
+    st = {"topology": int(env.core.topology[0]), "xhat": env.core.xhat(0)}
     assert st["topology"] == 0b011
     members = obs["car_1"][7 + 4 * n : 7 + 5 * n]
     np.testing.assert_array_equal(members, [1, 1, 1, 0])
@@ -93,5 +92,5 @@ def test_registered_in_the_pettingzoo_registry():
     import pettingzoo
 
     coalenv._register()  # repeated registration neither warns nor replaces
-    env = pettingzoo.make("parallel", "coalenv/Platoon-v0", reward="local")
+    env = pettingzoo.make("parallel", "coalenv/PlatoonMA-v1", reward="local")
     assert type(env).__name__ == "PlatoonParallelEnv" and env.reward_mode == "local"

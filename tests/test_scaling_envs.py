@@ -48,8 +48,8 @@ def test_lmi_switcher_through_the_env_equals_the_closed_loop(case):
     pol = LMISwitcher.from_env(env)
     assert pol.rule.method == ("box" if cfg.n_cars <= 6 else "ellipsoid")
     obs, _ = env.reset(seed=4)
-    x0 = env.unwrapped._xi[: cfg.n_x].copy()
-    xhat0 = x0 + env.unwrapped._xi[cfg.n_x + cfg.n_u :]
+    x0 = env.unwrapped.state["x"]
+    xhat0 = env.unwrapped.state["xhat"]
     seq, jx = [], 0.0
     done = False
     while not done:
@@ -125,7 +125,7 @@ def test_uncertified_actions_error_or_keep_the_current_topology():
     o2, r2, *_, info2 = ref.step(1)  # the current topology at the start is all links
     np.testing.assert_array_equal(o1, o2)
     assert r1 == r2 and info["action_replaced"] and info["requested_topology"] == 0 and info["topology"] == 1
-    assert "action_replaced" not in info2
+    assert info2["action_replaced"] is False and info2["requested_topology"] == info2["topology"]
     venv = gym.make_vec(
         "coalenv/Platoon-v0", num_envs=2, vectorization_mode="vector_entry_point", config=base.config,
         gain_table=table, uncertified_action="keep",

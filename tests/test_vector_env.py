@@ -32,7 +32,7 @@ def test_vector_env_equals_k_single_envs_with_autoreset(kw):
         for i, e in enumerate(envs):
             if done[i]:  # NEXT_STEP autoreset: this step resets, reward 0
                 o, r, te, tr = e.reset()[0], 0.0, False, False
-                assert not iv["_cost"][i]
+                assert iv["cost"]["total"][i] == 0.0 and iv["cost_total"][i] == 0.0
                 resets += 1
             else:
                 o, r, te, tr, info = e.step(acts[i] if multi else int(acts[i]))

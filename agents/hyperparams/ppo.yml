@@ -24,7 +24,7 @@ coalenv/PlatoonShielded-v0:
   ent_coef: 0.005
   clip_range: 0.2
   policy_kwargs: {net_arch: [64, 64]}
-coalenv/PlatoonMA-v0:
+coalenv/PlatoonMA-v1:
   n_envs: 4
   policy: MlpPolicy
   n_steps: 256

@@ -1,0 +1,478 @@
+"""The batched simulation core: K platoons advanced together, one period per call.
+
+Every env, runner and model-based policy of coalenv is a thin adapter over
+`PlatoonCore`: the single env (K = 1), the native vector env, the PettingZoo
+env, `coalenv.experiment.run_closed_loop` and `baselines.LookaheadOracle`.
+The closed loop, the bookkeeping of the error bound ``ρ``, the cost of a
+period, divergence and truncation are written here once.
+
+State of row ``i`` (public arrays, one row per platoon):
+
+=============  ==========  ===============================================
+``xi``         (K, 7N)     ``ξ = [x; u; e]``, ``e = x̂ - x``
+``rho``        (K,)        ``ρ``: the agents' bound ``eᵀ𝐏e ≤ ρ``
+``k``          (K,)        plant step (int)
+``topology``   (K,)        link bitmask of the active topology (int)
+=============  ==========  ===============================================
+
+One `advance` moves the chosen rows ``T`` plant steps (a switching period)
+with one certified topology each:
+
+- undisturbed: in closed form, ``ξ_T = 𝔸^T ξ``, ``J_x = ξᵀG_xξ``,
+  ``J_e = ξᵀG_eξ``, one matrix product per topology present;
+- with a `Disturbance` (leader acceleration, process and measurement
+  noise), a partial period or a recorded trajectory: plant step by plant step.
+
+The rules, for every row:
+
+- ``ρ ← β_Λ ρ + σ_Λ`` every plant step with the applied topology's ``(β, σ)``
+  (over a full period the affine map ``ρ_T = a ρ + b`` of `EnvModel`);
+- ``k ← k + steps``, ``comm = c |Λ| steps``;
+- *diverged* when ``‖ξ‖₂`` after the period exceeds ``diverge_bound`` or the
+  state or cost is not finite: the period then costs ``diverge_penalty``,
+  carried by ``J_x`` (``J_e = comm = 0``; each car's own cost is the penalty
+  over N) and non-finite entries of ``ξ`` are set to 0;
+- *truncated* when ``k ≥ horizon_steps`` and not diverged.
+
+Adapters add their own observation (a *readout*: a linear map of the next
+state that rides in the period's one matrix product) and their own action
+mapping; nothing else.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from .gains import GainTable
+from .model import observer_matrix
+from .simulation import EnvModel
+
+INTEGRATORS = ("auto", "steps")
+
+
+class Disturbance(NamedTuple):
+    """Exogenous inputs of the rows being advanced, plant step by plant step.
+
+    ``leader`` has shape ``(R, steps)`` (the leader acceleration ``a_0``),
+    ``process`` ``(R, steps, 3N)`` and ``measurement`` ``(R, steps, 2N)``
+    (None when off), for the ``R`` rows of one `PlatoonCore.advance`.
+    """
+
+    leader: np.ndarray
+    process: np.ndarray | None = None
+    measurement: np.ndarray | None = None
+
+
+class StepResult(NamedTuple):
+    """What one `PlatoonCore.advance` did to its rows.
+
+    Arrays have one entry per advanced row (in the order of ``rows``);
+    `PlatoonCore.advance_one` returns the same fields as Python scalars and
+    1-D arrays. Costs are unscaled sums over the plant steps of the period.
+    """
+
+    rows: np.ndarray
+    """Indices of the advanced rows, ``(R,)``."""
+    topology: np.ndarray
+    """Applied topology (link bitmask), ``(R,)``."""
+    xi: np.ndarray
+    """Next state ``[x; u; e]`` after the divergence rule, ``(R, 7N)``."""
+    J_x: np.ndarray
+    """``Σ xᵀQ_x x + uᵀR u`` over the period (the penalty on a diverged period)."""
+    J_e: np.ndarray
+    """``Σ eᵀQ_e e`` over the period."""
+    comm: np.ndarray
+    """``c |Λ|`` per plant step, summed."""
+    total: np.ndarray
+    """``J_x + J_e + comm``."""
+    diverged: np.ndarray
+    truncated: np.ndarray
+    rho: np.ndarray
+    """``ρ`` after the period."""
+    k: np.ndarray
+    """Plant step after the period."""
+    outputs: np.ndarray | None
+    """The readout of the next state, ``(R, E)``, when the core has one."""
+    car_costs: np.ndarray | None
+    """Each car's own stage cost ``(R, N)`` (``advance(..., car_costs=True)``)."""
+    trajectory: np.ndarray | None
+    """``ξ`` at every plant step of the period, ``(R, steps, 7N)`` (``record=True``)."""
+    rho_steps: np.ndarray | None
+    """``ρ`` at every plant step of the period, ``(R, steps)`` (``record=True``)."""
+
+
+def _as_rows(rows: int | np.ndarray | None, k: int) -> np.ndarray:
+    if rows is None:
+        return np.arange(k)
+    idx = np.atleast_1d(np.asarray(rows))
+    if idx.ndim != 1 or idx.dtype.kind not in "iu" or (idx.size and (idx.min() < 0 or idx.max() >= k)):
+        raise ValueError(f"rows: expected indices in [0, {k}) but found {rows!r}")
+    return idx.astype(np.int64)
+
+
+class PlatoonCore:
+    """K platoons of one gain table, advanced one switching period at a time.
+
+    Parameters
+    ----------
+    table :
+        The certified gains (`coalenv.design_gains`).
+    num_rows :
+        K, the number of platoons.
+    horizon_steps :
+        Rows are truncated at the first period end with ``k ≥ horizon_steps``.
+    diverge_bound, diverge_penalty :
+        The divergence rule (module docstring); ``inf`` never diverges on a
+        finite state.
+    integrator :
+        ``"auto"``: closed form when undisturbed; ``"steps"``: always plant
+        step by plant step.
+    readout :
+        Optional linear map of the next state returned in
+        ``StepResult.outputs``: shape ``(7N, E)`` or, per topology, ``(2^L, 7N, E)``.
+    """
+
+    def __init__(
+        self,
+        table: GainTable,
+        num_rows: int = 1,
+        *,
+        horizon_steps: int,
+        diverge_bound: float = math.inf,
+        diverge_penalty: float = 1e9,
+        integrator: str = "auto",
+        readout: np.ndarray | None = None,
+    ) -> None:
+        if isinstance(num_rows, bool) or not isinstance(num_rows, (int, np.integer)) or num_rows < 1:
+            raise ValueError(f"num_rows: expected an integer >= 1 but found {num_rows!r}")
+        if isinstance(horizon_steps, bool) or not isinstance(horizon_steps, (int, np.integer)) or horizon_steps < 1:
+            raise ValueError(f"horizon_steps: expected an integer >= 1 but found {horizon_steps!r}")
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator: expected one of {INTEGRATORS} but found {integrator!r}")
+        if not diverge_bound > 0:
+            raise ValueError(f"diverge_bound: expected a value > 0 but found {diverge_bound!r}")
+        self.table = table
+        self.config = cfg = table.config
+        self.model = m = EnvModel.for_table(table)
+        self.num_rows = K = int(num_rows)
+        self.horizon_steps = int(horizon_steps)
+        self.diverge_bound = float(diverge_bound)
+        self.diverge_penalty = float(diverge_penalty)
+        self.integrator = integrator
+        self.n_xi = n = m.n_xi
+        self.n_topologies = len(m.valid)
+        self.period_steps = cfg.period_steps
+        self.pbold = observer_matrix(cfg)
+        self.xi = np.zeros((K, n))
+        self.rho = np.zeros(K)
+        self.k = np.zeros(K, dtype=np.int64)
+        self.topology = np.full(K, self.n_topologies - 1, dtype=np.int64)
+
+        if readout is not None:
+            readout = np.asarray(readout, dtype=float)
+            if readout.ndim == 2:
+                readout = np.broadcast_to(readout, (self.n_topologies, *readout.shape))
+            if readout.ndim != 3 or readout.shape[:2] != (self.n_topologies, n):
+                raise ValueError(
+                    f"readout: expected shape ({n}, E) or ({self.n_topologies}, {n}, E) but found {readout.shape}"
+                )
+        self.readout = readout
+        # ξ0 @ fused[mask] = [G_x ξ0 | G_e ξ0 | ΦᵀΦ ξ0 | ξ_T | readout(ξ_T)]: the period's one product
+        phi_phi = np.einsum("mij,mkj->mik", m.phi_t, m.phi_t)
+        parts = [m.gram[:, 0], m.gram[:, 1], phi_phi, m.phi_t]
+        if readout is not None:
+            parts.append(m.phi_t @ readout)
+        self._fused = np.ascontiguousarray(np.concatenate(parts, axis=2))
+        # scalar copies for `advance_one`
+        self._bound2 = self.diverge_bound**2
+        self._comm = m.link_cost_period.tolist()
+        self._rho_a = m.rho_a.tolist()
+        self._rho_b = m.rho_b.tolist()
+        self._valid = m.valid.tolist()
+        self._closed_form_ok = integrator == "auto"
+        nxu = cfg.n_x + cfg.n_u
+        self._nxu = nxu
+        self._owner_onehot = (m.owner[:, None] == np.arange(cfg.n_cars)[None, :]).astype(float)
+        self._amat_t = np.ascontiguousarray(np.transpose(m.amat, (0, 2, 1)))
+        self._gain_l_t = np.ascontiguousarray(np.transpose(m.gains_l, (0, 2, 1)))
+
+    # ----------------------------------------------------------------- state
+    def reset(
+        self,
+        rows: int | np.ndarray | None,
+        x0: np.ndarray,
+        xhat0: np.ndarray,
+        u0: np.ndarray | None = None,
+        rho0: float | np.ndarray | None = None,
+        topology: int | np.ndarray | None = None,
+        k: int | np.ndarray = 0,
+    ) -> None:
+        """Start ``rows`` from ``(x0, x̂0)``, shape ``(3N,)`` or ``(R, 3N)``.
+
+        ``u0`` defaults to 0, ``ρ0`` to ``e0ᵀ𝐏e0`` (the agents know the size
+        of the initial error, not its value), the topology to every link on
+        and ``k`` to 0. A state beyond ``diverge_bound`` is refused.
+        """
+        cfg = self.config
+        idx = _as_rows(rows, self.num_rows)
+        r = idx.size
+        nx, nu = cfg.n_x, cfg.n_u
+
+        def block(name: str, v, width: int) -> np.ndarray:
+            a = np.asarray(v, dtype=float)
+            if a.shape == (width,):
+                a = np.broadcast_to(a, (r, width))
+            if a.shape != (r, width) or not np.all(np.isfinite(a)):
+                raise ValueError(
+                    f"{name}: expected finite values of shape ({width},) or ({r}, {width}) but found {a.shape}"
+                )
+            return a
+
+        x = block("x0", x0, nx)
+        e = block("xhat0", xhat0, nx) - x
+        u = np.zeros((r, nu)) if u0 is None else block("u0", u0, nu)
+        xi = np.concatenate([x, u, e], axis=1)
+        norm2 = np.einsum("ki,ki->k", xi, xi)
+        bad = ~(norm2 <= self._bound2)
+        if np.any(bad):
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"reset: the initial ‖[x; u; e]‖ = {math.sqrt(norm2[i]):.4g} exceeds "
+                f"diverge_bound = {self.diverge_bound:g}" + (f" (row {int(idx[i])})" if self.num_rows > 1 else "")
+            )
+        if rho0 is None:
+            rho = np.einsum("ki,ij,kj->k", e, self.pbold, e)
+        else:
+            rho = np.broadcast_to(np.asarray(rho0, dtype=float), (r,))
+            if not np.all(np.isfinite(rho) & (rho >= 0)):
+                raise ValueError(f"rho0: expected finite values >= 0 but found {rho0!r}")
+        top = self.n_topologies - 1 if topology is None else topology
+        top = np.broadcast_to(np.asarray(top), (r,))
+        if top.dtype.kind not in "iu" or np.any((top < 0) | (top >= self.n_topologies)):
+            raise ValueError(f"topology: expected link bitmasks in [0, {self.n_topologies}) but found {topology!r}")
+        self.xi[idx] = xi
+        self.rho[idx] = rho
+        self.topology[idx] = top
+        self.k[idx] = k
+
+    def xhat(self, rows: int | np.ndarray | None = None) -> np.ndarray:
+        """``x̂ = x + e`` of ``rows`` (all by default)."""
+        nx, nxu = self.config.n_x, self._nxu
+        xi = self.xi if rows is None else self.xi[rows]
+        return xi[..., :nx] + xi[..., nxu:]
+
+    def read(self, rows: int | np.ndarray | None = None) -> np.ndarray:
+        """The readout of the current state of ``rows`` (all by default)."""
+        if self.readout is None:
+            raise ValueError("read: this core was built without a readout")
+        idx = _as_rows(rows, self.num_rows)
+        return np.einsum("ki,kij->kj", self.xi[idx], self.readout[self.topology[idx]])
+
+    # ------------------------------------------------------------- advance
+    def check_masks(self, masks: np.ndarray) -> None:
+        """Raise unless every mask is a certified topology of the table."""
+        bad = (masks < 0) | (masks >= self.n_topologies)
+        if not np.any(bad):
+            bad = ~self.model.valid[masks]
+        if np.any(bad):
+            m = int(masks[np.flatnonzero(bad)[0]])
+            why = self.table.dropped.get(m, "not a topology of this platoon")
+            raise ValueError(f"topology {m}: not certified ({why}); certified topologies: {self.table.masks}")
+
+    def advance(
+        self,
+        masks: np.ndarray | int,
+        disturbance: Disturbance | None = None,
+        rows: np.ndarray | None = None,
+        *,
+        steps: int | None = None,
+        car_costs: bool = False,
+        record: bool = False,
+    ) -> StepResult:
+        """Advance ``rows`` (all by default) ``steps`` plant steps (a period by default),
+        row ``rows[j]`` with the certified topology ``masks[j]``."""
+        idx = _as_rows(rows, self.num_rows)
+        r = idx.size
+        masks = np.broadcast_to(np.asarray(masks, dtype=np.int64), (r,))
+        self.check_masks(masks)
+        T = self.period_steps
+        steps = T if steps is None else int(steps)
+        if not 1 <= steps <= T:
+            raise ValueError(f"steps: expected an integer in [1, {T}] but found {steps!r}")
+        xi0 = self.xi[idx]
+        m = self.model
+        n = self.n_xi
+        out_w = 0 if self.readout is None else self._fused.shape[2] - 4 * n
+        groups = self._groups(masks)
+        traj = rho_steps = car = None
+        if disturbance is None and steps == T and self._closed_form_ok and not record:
+            y = np.empty((r, self._fused.shape[2]))
+            for mask, sel in groups:
+                y[sel] = xi0[sel] @ self._fused[mask] if sel is not None else xi0 @ self._fused[mask]
+            q = np.einsum("kji,ki->kj", y[:, : 3 * n].reshape(r, 3, n), xi0)
+            jx, je, norm2 = q[:, 0], q[:, 1], q[:, 2]
+            xi = y[:, 3 * n : 4 * n]
+            outputs = y[:, 4 * n :] if out_w else None
+            if car_costs:
+                car = np.empty((r, self.config.n_cars))
+                for mask, sel in groups:
+                    x = xi0 if sel is None else xi0[sel]
+                    car[slice(None) if sel is None else sel] = np.einsum("ki,cij,kj->kc", x, m.gram_car[mask], x)
+            rho = m.rho_a[masks] * self.rho[idx] + m.rho_b[masks]
+        else:
+            xi, acc, traj = self._run_steps(xi0, groups, disturbance, steps, record, r)
+            norm2 = np.einsum("ki,ki->k", xi, xi)
+            jx = acc[:, : self._nxu].sum(axis=1)
+            je = acc[:, self._nxu :].sum(axis=1)
+            if car_costs:
+                car = acc @ self._owner_onehot
+            outputs = self._readout_of(xi, groups, r) if out_w else None
+            rho, rho_steps = self._rho_over(self.rho[idx], masks, steps, record)
+        comm = m.link_cost_period[masks] * (steps / T)
+        return self._settle(
+            idx, masks, xi, jx, je, comm, norm2, rho, self.k[idx] + steps, outputs, car, traj, rho_steps
+        )
+
+    def advance_one(self, mask: int, disturbance: Disturbance | None = None, row: int = 0, car_costs: bool = False):
+        """`advance` of one row by a full period; the result's fields are scalars and 1-D arrays.
+
+        The undisturbed period that neither diverges nor ends the episode is
+        computed here with Python scalars (one matrix product and one dot);
+        every other case goes through `advance`.
+        """
+        if (
+            disturbance is None
+            and not car_costs
+            and self._closed_form_ok
+            and 0 <= mask < self.n_topologies
+            and self._valid[mask]
+        ):
+            xi0 = self.xi[row]
+            y = xi0 @ self._fused[mask]
+            n = self.n_xi
+            jx, je, norm2 = np.dot(y[: 3 * n].reshape(3, n), xi0).tolist()
+            comm = self._comm[mask]
+            total = jx + je + comm
+            k = int(self.k[row]) + self.period_steps
+            if norm2 <= self._bound2 and total < math.inf and k < self.horizon_steps:
+                xi = y[3 * n : 4 * n]
+                rho = self._rho_a[mask] * float(self.rho[row]) + self._rho_b[mask]
+                self.xi[row] = xi
+                self.rho[row] = rho
+                self.k[row] = k
+                self.topology[row] = mask
+                outputs = y[4 * n :] if self.readout is not None else None
+                return StepResult(row, mask, xi, jx, je, comm, total, False, False, rho, k, outputs, None, None, None)
+        res = self.advance(np.array([mask]), disturbance, np.array([row]), car_costs=car_costs)
+        return StepResult(*(v if v is None else (v[0].tolist() if v.ndim == 1 else v[0]) for v in res))
+
+    # ------------------------------------------------------------ internals
+    @staticmethod
+    def _groups(masks: np.ndarray) -> list[tuple[int, np.ndarray | None]]:
+        """``(mask, positions)`` per topology present; positions None when there is one."""
+        first = masks[0]
+        if np.all(masks == first):
+            return [(int(first), None)]
+        order = np.argsort(masks, kind="stable")
+        sm = masks[order]
+        cuts = np.flatnonzero(sm[1:] != sm[:-1]) + 1
+        starts = np.concatenate([[0], cuts])
+        ends = np.concatenate([cuts, [sm.size]])
+        return [(int(sm[a]), order[a:b]) for a, b in zip(starts, ends)]
+
+    def _run_steps(self, xi, groups, dist: Disturbance | None, steps: int, record: bool, r: int):
+        """Plant step by plant step: ``ξ(k+1) = 𝔸_Λ ξ(k)`` plus the disturbance's effect.
+
+        The leader acceleration and process noise move ``x`` and, unseen by
+        the observer, ``e`` the other way; measurement noise enters ``x̂``
+        (so ``e``) through ``L_Λ``. Returns the final ``ξ``, the stage cost
+        summed per variable of ``ξ`` ``(R, 7N)`` and, with ``record``, the
+        trajectory of the stages.
+        """
+        cfg = self.config
+        nx, nxu = cfg.n_x, self._nxu
+        w_stage = self.model.stage_weights
+        b0 = self.model.b0
+        acc = np.zeros_like(xi)
+        traj = np.empty((r, steps, self.n_xi)) if record else None
+        if dist is not None:
+            for name, arr, width in (
+                ("leader", dist.leader, None),
+                ("process", dist.process, cfg.n_x),
+                ("measurement", dist.measurement, cfg.n_y),
+            ):
+                if arr is None:
+                    continue
+                want = (r, steps) if width is None else (r, steps, width)
+                if np.shape(arr) != want:
+                    raise ValueError(f"disturbance.{name}: expected shape {want} but found {np.shape(arr)}")
+        xi = xi.copy()
+        for j in range(steps):
+            if record:
+                traj[:, j] = xi
+            acc += w_stage * xi * xi
+            nxt = np.empty_like(xi)
+            for mask, sel in groups:
+                s = slice(None) if sel is None else sel
+                nxt[s] = xi[s] @ self._amat_t[mask]
+                if dist is not None and dist.measurement is not None:
+                    nxt[s, nxu:] += dist.measurement[s, j] @ self._gain_l_t[mask]
+            if dist is not None:
+                d = dist.leader[:, j, None] * b0[None, :]
+                if dist.process is not None:
+                    d = d + dist.process[:, j]
+                nxt[:, :nx] += d
+                nxt[:, nxu:] -= d
+            xi = nxt
+        return xi, acc, traj
+
+    def _readout_of(self, xi: np.ndarray, groups, r: int) -> np.ndarray:
+        out = np.empty((r, self.readout.shape[2]))
+        for mask, sel in groups:
+            s = slice(None) if sel is None else sel
+            out[s] = xi[s] @ self.readout[mask]
+        return out
+
+    def _rho_over(self, rho: np.ndarray, masks: np.ndarray, steps: int, record: bool):
+        m = self.model
+        if steps == self.period_steps and not record:
+            return m.rho_a[masks] * rho + m.rho_b[masks], None
+        beta, sigma = m.beta[masks], m.sigma[masks]
+        rec = np.empty((rho.size, steps)) if record else None
+        for j in range(steps):
+            if record:
+                rec[:, j] = rho
+            rho = beta * rho + sigma
+        return rho, rec
+
+    def _settle(self, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_steps) -> StepResult:
+        """The divergence and truncation rules; writes the rows' new state."""
+        total = jx + je + comm
+        diverged = ~((norm2 <= self._bound2) & (total < math.inf))
+        if np.any(diverged):
+            pen = self.diverge_penalty
+            total = np.where(diverged, pen, total)
+            jx = np.where(diverged, pen, jx)
+            je = np.where(diverged, 0.0, je)
+            comm = np.where(diverged, 0.0, comm)
+            xi = np.where(np.isfinite(xi), xi, 0.0)
+            if car is not None:
+                car = np.where(diverged[:, None], pen / self.config.n_cars, car)
+            if outputs is not None:
+                outputs = outputs.copy()
+                for j in np.flatnonzero(diverged):
+                    outputs[j] = xi[j] @ self.readout[masks[j]]
+        truncated = (k >= self.horizon_steps) & ~diverged
+        self.xi[idx] = xi
+        self.rho[idx] = rho
+        self.k[idx] = k
+        self.topology[idx] = masks
+        return StepResult(
+            idx, masks, xi, jx, je, comm, total, diverged, truncated, rho, k, outputs, car, traj, rho_steps
+        )
+
+
+__all__ = ["Disturbance", "PlatoonCore", "StepResult"]

@@ -1,0 +1,312 @@
+"""What an episode of the platoon envs is made of, shared by every env.
+
+`EnvOptions` (horizon, reward scale, initial distribution, disturbances,
+divergence, info), the initial-state distribution, the per-period
+disturbance draws, the reset options, the observation bounds and the info
+dict. The envs (`coalenv.env`, `coalenv.vector_env`, `coalenv.parallel`)
+map these onto their own APIs; the simulation itself is `coalenv.core`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from .config import PAPER_ACCEL_ERROR, PAPER_X0, ConfigError, PlatoonConfig, check_keys
+from .core import Disturbance, PlatoonCore
+from .gains import GainTable
+from .observation import RHO_SCALE, U_SCALE, X_SCALE, ObservationLayout
+
+LEADER_PROFILES = ("none", "brake", "sine", "random")
+ACTION_FORMATS = ("discrete", "multibinary")
+OBSERVE = ("estimate", "true")
+INITIAL = ("random", "paper")
+
+#: Per-car half-widths of the default initial box: the largest |x| of the paper's cars.
+INIT_HALF_WIDTHS = (5.0, 4.5, 4.5)
+
+
+@dataclass(frozen=True)
+class EnvOptions:
+    """Options of the platoon envs (everything but the plant, which is `PlatoonConfig`)."""
+
+    horizon_s: float = 20.0
+    """Episode length [s]; truncated at the first decision at or after it."""
+    action_format: str = "discrete"
+    """``"discrete"``: Discrete(2^L) link bitmask; ``"multibinary"``: one bit per link."""
+    observe: str = "estimate"
+    """``"estimate"``: what the agents know; ``"true"``: also the true state (privileged)."""
+    reward_scale: float = 1000.0
+    """reward = -(Σ ℓ + c |Λ| over the period) / reward_scale."""
+    initial: str = "random"
+    """``"random"``: uniform box, ±accel_error on every a_i; ``"paper"``: the paper's run."""
+    init_scale: float = 1.0
+    """Scale of the initial box (half-widths 5 m, 4.5 m/s, 4.5 m/s² per car at 1.0)."""
+    accel_error: float = 10.0
+    """Initial estimation error on every a_i [m/s²], random sign (``initial="random"``)."""
+    leader: str = "none"
+    """Leader acceleration a_0(t): none, brake (and recover), sine, random (per period)."""
+    leader_amplitude: float = 2.0
+    """a_0 amplitude [m/s²]: braking level, sine amplitude, or random range ±."""
+    leader_period_s: float = 8.0
+    """Sine period [s]; for brake: braking lasts period/4 from t = period/4, recovery as long at half."""
+    process_noise: float = 0.0
+    """Std of Gaussian noise added to every state each plant step."""
+    measurement_noise: float = 0.0
+    """Std of Gaussian noise on every measured output each plant step."""
+    integrator: str = "auto"
+    """``"auto"``: closed-form jump when undisturbed; ``"steps"``: always step by step."""
+    diverge_bound: float = 1e4
+    """An episode ends (diverged) when ‖ξ‖₂ = ‖[x; u; e]‖₂ exceeds this or is not finite."""
+    diverge_penalty: float = 1e9
+    """Cost charged (before scaling) on the step that diverges."""
+    info_certificate: bool = False
+    """Add r_Λ of every topology and whether the choice keeps the certificate to info."""
+    uncertified_action: str = "error"
+    """An action for a topology the design dropped: ``"error"`` (default) raises with the
+    reason; ``"keep"`` applies the current topology instead and says so in
+    ``info["action_replaced"]`` and ``info["requested_topology"]`` (for learners whose
+    ``Discrete(2^L)`` space includes dropped topologies)."""
+    worst_case: str = "auto"
+    """How ``r_Λ`` (info, the shield) takes the worst case: ``"box"`` (the paper's, N <= 6),
+    ``"ellipsoid"`` (exact and tighter) or ``"auto"`` (box up to N = 6)."""
+
+    def __post_init__(self) -> None:
+        def choice(name: str, valid: tuple[str, ...]) -> None:
+            if getattr(self, name) not in valid:
+                raise ConfigError(f"{name}: expected one of {valid} but found {getattr(self, name)!r}")
+
+        choice("action_format", ACTION_FORMATS)
+        choice("observe", OBSERVE)
+        choice("initial", INITIAL)
+        choice("leader", LEADER_PROFILES)
+        choice("integrator", ("auto", "steps"))
+        from .switching import WORST_CASE_METHODS
+
+        choice("worst_case", WORST_CASE_METHODS)
+        choice("uncertified_action", ("error", "keep"))
+        for name in ("horizon_s", "reward_scale", "leader_period_s", "diverge_bound", "diverge_penalty"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name}: expected a finite value > 0 but found {v!r}")
+        for name in ("init_scale", "accel_error", "leader_amplitude", "process_noise", "measurement_noise"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name}: expected a finite value >= 0 but found {v!r}")
+
+    @property
+    def disturbed(self) -> bool:
+        return self.leader != "none" or self.process_noise > 0 or self.measurement_noise > 0
+
+
+def make_options(options: EnvOptions | dict | None, kwargs: dict) -> EnvOptions:
+    if not isinstance(options, EnvOptions):
+        check_keys(EnvOptions, options or {})
+    base = options if isinstance(options, EnvOptions) else EnvOptions(**(options or {}))
+    if kwargs:
+        check_keys(EnvOptions, kwargs)
+        import dataclasses
+
+        base = dataclasses.replace(base, **kwargs)
+    return base
+
+
+def draw_initial_uniforms(rng: np.random.Generator, config: PlatoonConfig) -> np.ndarray:
+    """The one draw behind a random initial state: ``4N`` uniforms on [0, 1)."""
+    return rng.random(4 * config.n_cars)
+
+
+def initial_from_uniforms(u: np.ndarray, config: PlatoonConfig, opts: EnvOptions) -> tuple[np.ndarray, np.ndarray]:
+    """``(x0, xhat0)`` from uniforms ``(..., 4N)``: x0 uniform in the box, ±accel_error on every a_i."""
+    n = config.n_cars
+    hw = np.tile(INIT_HALF_WIDTHS, n) * opts.init_scale
+    x0 = (2.0 * u[..., : 3 * n] - 1.0) * hw
+    xhat0 = x0.copy()
+    xhat0[..., 2::3] += opts.accel_error * np.where(u[..., 3 * n :] < 0.5, -1.0, 1.0)
+    return x0, xhat0
+
+
+def sample_initial_state(
+    rng: np.random.Generator, config: PlatoonConfig, opts: EnvOptions
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(x0, xhat0)`` from the env's distribution (the one function all envs use)."""
+    if opts.initial == "paper":
+        return paper_initial_condition(config)
+    return initial_from_uniforms(draw_initial_uniforms(rng, config), config, opts)
+
+
+def leader_profile(opts: EnvOptions, t: np.ndarray) -> np.ndarray:
+    """Deterministic a_0(t) of the ``brake`` and ``sine`` profiles (0 for the others)."""
+    amp, per = opts.leader_amplitude, opts.leader_period_s
+    if opts.leader == "sine":
+        return amp * np.sin(2 * np.pi * t / per)
+    if opts.leader == "brake":
+        q = per / 4
+        return np.where((t >= q) & (t < 2 * q), -amp, np.where((t >= 2 * q) & (t < 3 * q), amp, 0.0))
+    return np.zeros_like(t)
+
+
+def draw_disturbance(
+    rng: np.random.Generator, config: PlatoonConfig, opts: EnvOptions, k0: int
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Leader input ``(T,)``, process noise ``(T, nx)``, measurement noise ``(T, ny)`` of one period.
+
+    Draws, in this order: the random leader level, the process noise, the
+    measurement noise (each only when active), so single and vector envs agree.
+    """
+    T = config.period_steps
+    if opts.leader == "random":
+        a0 = np.full(T, rng.uniform(-opts.leader_amplitude, opts.leader_amplitude))
+    else:
+        a0 = leader_profile(opts, (k0 + np.arange(T)) * config.ts)
+    w = rng.normal(0.0, opts.process_noise, size=(T, config.n_x)) if opts.process_noise > 0 else None
+    v = rng.normal(0.0, opts.measurement_noise, size=(T, config.n_y)) if opts.measurement_noise > 0 else None
+    return a0, w, v
+
+
+def check_reset_options(options: dict | None, config: PlatoonConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """Validated ``(x0, xhat0)`` from ``reset(options=...)``, or None to sample."""
+    if not options:
+        return None
+    unknown = sorted(set(options) - {"initial_state", "initial_estimate"})
+    if unknown:
+        raise ValueError(f"reset options: unknown key(s) {unknown}; valid: ['initial_state', 'initial_estimate']")
+    if "initial_state" not in options:
+        raise ValueError("reset options: 'initial_estimate' needs 'initial_state' too")
+    out = []
+    for key in ("initial_state", "initial_estimate"):
+        if key not in options:
+            out.append(out[0].copy())
+            continue
+        try:
+            arr = np.array(options[key], dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{key}: expected {config.n_x} numbers but found {options[key]!r}") from None
+        if arr.shape != (config.n_x,):
+            raise ValueError(f"{key}: expected shape ({config.n_x},) but found {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{key}: expected finite values but found {arr}")
+        out.append(arr)
+    return out[0], out[1]
+
+
+def observation_box(
+    layout: ObservationLayout, pbold: np.ndarray, opts: EnvOptions, time_high: float = 1.0
+) -> spaces.Box:
+    """Finite bounds that hold while ‖[x; u; e]‖ ≤ diverge_bound (every non-diverged step).
+
+    |x̂_j| ≤ |x_j| + |e_j| ≤ 2 B, |u_j| ≤ B, and ρ never exceeds
+    max(ρ(0), σ/(1-β)) ≤ λ_max(𝐏) B² + 1 for the designed (β, σ).
+    """
+    b = opts.diverge_bound
+    sl = layout.slices
+    rho_max = float(np.linalg.eigvalsh(pbold)[-1]) * b * b + 1.0
+    low = np.zeros(layout.size)
+    high = np.zeros(layout.size)
+    for name, lim in (("xhat", 2 * b * X_SCALE), ("u", b * U_SCALE)):
+        low[sl[name]], high[sl[name]] = -lim, lim
+    low[sl["rho"]], high[sl["rho"]] = 0.0, rho_max * RHO_SCALE
+    low[sl["log_rho"]], high[sl["log_rho"]] = math.log(1e-12) / 16.0, math.log(rho_max + 1e-12) / 16.0
+    low[sl["topology"]], high[sl["topology"]] = 0.0, 1.0
+    # the episode ends at the first decision at or after the horizon: k / horizon can pass 1
+    low[sl["time"]], high[sl["time"]] = 0.0, max(1.0, time_high)
+    if layout.privileged:
+        low[sl["x"]], high[sl["x"]] = -b * X_SCALE, b * X_SCALE
+    return spaces.Box(low, high, dtype=np.float64)
+
+
+def paper_initial_condition(config: PlatoonConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(x0, xhat0)``: the paper's state and the 10 m/s² error on every ``a_i``."""
+    config = config or PlatoonConfig.paper()
+    if config.n_cars != 4:
+        raise ValueError(f"the paper's initial condition is for N = 4 but found N = {config.n_cars}")
+    x0 = np.array(PAPER_X0, dtype=float).reshape(-1)
+    e0 = np.zeros(12)
+    e0[2::3] = PAPER_ACCEL_ERROR
+    return x0, x0 + e0
+
+
+def horizon_steps_of(config: PlatoonConfig, opts: EnvOptions) -> int:
+    """The episode's horizon in plant steps (it ends at the first decision at or after it)."""
+    return int(math.ceil(round(opts.horizon_s / config.ts, 9)))
+
+
+def make_core(table: GainTable, opts: EnvOptions, num_rows: int = 1, readout: np.ndarray | None = None) -> PlatoonCore:
+    """The simulation core of an env with these options."""
+    return PlatoonCore(
+        table,
+        num_rows,
+        horizon_steps=horizon_steps_of(table.config, opts),
+        diverge_bound=opts.diverge_bound,
+        diverge_penalty=opts.diverge_penalty,
+        integrator=opts.integrator,
+        readout=readout,
+    )
+
+
+def disturbance_for(rngs: list[np.random.Generator], config: PlatoonConfig, opts: EnvOptions, ks) -> Disturbance:
+    """One period's `Disturbance` for several platoons, each drawn from its own generator."""
+    draws = [draw_disturbance(rng, config, opts, int(k)) for rng, k in zip(rngs, ks)]
+    a0 = np.stack([d[0] for d in draws])
+    w = np.stack([d[1] for d in draws]) if opts.process_noise > 0 else None
+    v = np.stack([d[2] for d in draws]) if opts.measurement_noise > 0 else None
+    return Disturbance(a0, w, v)
+
+
+#: Keys of every step's and reset's info dict (`step_info`); see the README's "Infos" table.
+INFO_KEYS = (
+    "cost_J_x",
+    "cost_J_e",
+    "cost_comm",
+    "cost_total",
+    "topology",
+    "coalition",
+    "rho",
+    "diverged",
+    "action_replaced",
+    "requested_topology",
+)
+#: Added with ``info_certificate=True``.
+CERTIFICATE_INFO_KEYS = ("r", "keeps_certificate")
+
+
+def step_info(
+    labels: np.ndarray,
+    topology: int,
+    rho: float,
+    costs: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
+    diverged: bool = False,
+    requested: int | None = None,
+    certificate: tuple[np.ndarray, bool] | None = None,
+) -> dict[str, Any]:
+    """The flat info dict of one step (or of a reset, with zero costs): numbers and fixed-shape arrays.
+
+    ``labels`` are the coalition labels of every topology (`EnvModel.labels`);
+    ``costs`` is ``(J_x, J_e, comm, total)`` of the step, unscaled.
+    """
+    info = {
+        "cost_J_x": costs[0],
+        "cost_J_e": costs[1],
+        "cost_comm": costs[2],
+        "cost_total": costs[3],
+        "topology": topology,
+        "coalition": labels[topology].copy(),
+        "rho": rho,
+        "diverged": diverged,
+        "action_replaced": requested is not None,
+        "requested_topology": topology if requested is None else requested,
+    }
+    if certificate is not None:
+        info["r"], info["keeps_certificate"] = certificate
+    return info
+
+
+def certificate_bounds(rule, n_topologies: int, xhat: np.ndarray, u: np.ndarray, rho: float) -> np.ndarray:
+    """``r_Λ`` of every topology (``inf`` for dropped ones) from what the agents know."""
+    r = np.full(n_topologies, np.inf)
+    r[rule.masks] = rule.costs(xhat, u, rho)
+    return r
