@@ -55,6 +55,10 @@ def observation_readout(layout: ObservationLayout) -> np.ndarray:
     return m_obs
 
 
+#: Integer types that take the fast path of `PlatoonEnv.topology_of` (what SB3, Tianshou and TorchRL pass).
+_INT_TYPES = (int, np.int64, np.int32, np.intp)
+
+
 def action_to_mask(action: Any, space: spaces.Space, weights: np.ndarray) -> int:
     """The link bitmask of an element of ``space`` (``Discrete`` or ``MultiBinary``), or ``ValueError``."""
     if not space.contains(action):
@@ -117,8 +121,7 @@ class PlatoonEnv(gym.Env):
     ``topology`` (applied link bitmask), ``coalition`` (shape ``(N,)``: every
     car's coalition, numbered from 0 by the coalition's first car), ``rho``,
     ``diverged``, ``action_replaced`` and ``requested_topology`` (see
-    ``uncertified_action``). ``info["cost"]`` repeats the four costs as the dict
-    ``{"J_x", "J_e", "comm", "total"}``. With ``info_certificate=True`` (about
+    ``uncertified_action``). With ``info_certificate=True`` (about
     0.1 ms a step): ``r`` (the LMI bound ``r_Λ`` of every topology at the
     decision, ``np.inf`` for dropped ones) and ``keeps_certificate`` (``r`` of
     the choice does not exceed ``r`` of the topology that was active).
@@ -195,10 +198,12 @@ class PlatoonEnv(gym.Env):
         last_k = self.n_decisions * cfg.period_steps
         self.observation_space = observation_box(lay, self.core.pbold, opts, last_k / self.horizon_steps)
         self._weights = 1 << np.arange(cfg.n_links)
+        self._discrete = self.action_format == "discrete"
         self._i_rho = lay.slices["rho"].start
         self._bit_lists = [row.tolist() for row in self.model.bits]
         self._valid = self.model.valid.tolist()
         self._disturbed = opts.disturbed
+        self._info_certificate = opts.info_certificate
         self._reward_scale = opts.reward_scale
         self._rule = None
         self._done = True
@@ -208,8 +213,10 @@ class PlatoonEnv(gym.Env):
     # ----------------------------------------------------------- helpers
     def topology_of(self, action: Any) -> int:
         """The link bitmask of an action (any element of ``action_space``), or ``ValueError``."""
-        if type(action) in (int, np.int64) and 0 <= action < self.n_topologies and self.action_format == "discrete":
-            return int(action)
+        if type(action) in _INT_TYPES and self._discrete:
+            a = int(action)
+            if 0 <= a < self.n_topologies:
+                return a
         return action_to_mask(action, self.action_space, self._weights)
 
     def _applied(self, mask: int) -> tuple[int, int | None]:
@@ -237,7 +244,7 @@ class PlatoonEnv(gym.Env):
 
     def _obs(self) -> np.ndarray:
         c = self.core
-        return self._finish_obs(c.read(0)[0], float(c.rho[0]), int(c.k[0]), int(c.topology[0]))
+        return self._finish_obs(c.read(0), float(c.rho[0]), int(c.k[0]), int(c.topology[0]))
 
     @property
     def state(self) -> dict[str, Any]:
@@ -269,7 +276,6 @@ class PlatoonEnv(gym.Env):
         if self.options.info_certificate:
             cert = (self.certificate_bounds(), True)
         info = step_info(self.model.labels, top, rho, certificate=cert)
-        info["cost"] = {"J_x": 0.0, "J_e": 0.0, "comm": 0.0, "total": 0.0}
         return self._obs(), info
 
     def step(self, action: Any):
@@ -278,7 +284,7 @@ class PlatoonEnv(gym.Env):
         mask, requested = self._applied(self.topology_of(action))
         c = self.core
         cert = None
-        if self.options.info_certificate:
+        if self._info_certificate:
             r = self.certificate_bounds()
             cert = (r, bool(r[mask] <= r[c.topology[0]]))
         dist = None
@@ -293,7 +299,6 @@ class PlatoonEnv(gym.Env):
         info = step_info(
             self.model.labels, mask, res.rho, (res.J_x, res.J_e, res.comm, res.total), res.diverged, requested, cert
         )
-        info["cost"] = {"J_x": res.J_x, "J_e": res.J_e, "comm": res.comm, "total": res.total}
         return obs, -res.total / self._reward_scale, res.diverged, res.truncated, info
 
     def certificate_bounds(self) -> np.ndarray:

@@ -270,7 +270,7 @@ class PlatoonParallelEnv(ParallelEnv):
         top, rho = int(c.topology[0]), float(c.rho[0])
         cert = (self._certificate_bounds(), True) if self.options.info_certificate else None
         zeros = np.zeros(self.config.n_cars)
-        return self._observations(c.read(0)[0]), self._infos(
+        return self._observations(c.read(0)), self._infos(
             step_info(self.model.labels, top, rho, certificate=cert), zeros
         )
 

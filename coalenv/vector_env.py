@@ -177,9 +177,6 @@ class PlatoonVectorEnv(VectorEnv):
         for key, v in values.items():
             infos[key] = v
             infos["_" + key] = np.ones(K, dtype=bool)
-        infos["cost"] = {"J_x": jx, "J_e": je, "comm": comm, "total": total}
-        infos["cost"].update({f"_{k}": np.ones(K, dtype=bool) for k in ("J_x", "J_e", "comm", "total")})
-        infos["_cost"] = np.ones(K, dtype=bool)
         return infos
 
     # ----------------------------------------------------------------- API
@@ -280,7 +277,6 @@ class PlatoonVectorEnv(VectorEnv):
             # the reset rows report their reset state and zero cost
             for key in ("cost_J_x", "cost_J_e", "cost_comm", "cost_total"):
                 infos[key] = np.where(finished, 0.0, infos[key])
-            infos["cost"] = {**infos["cost"], **{k: infos["cost_" + k] for k in ("J_x", "J_e", "comm", "total")}}
             infos["diverged"] = np.zeros(K, dtype=bool)
         return obs, rewards, diverged, truncated, infos
 

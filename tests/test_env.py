@@ -20,7 +20,7 @@ def rollout(env, actions, seed):
     out.append(obs)
     for a in actions:
         obs, r, te, tr, info = env.step(a)
-        out.append((obs, r, te, tr, info["cost"]["total"]))
+        out.append((obs, r, te, tr, info["cost_total"]))
         if te or tr:
             obs, _ = env.reset()
             out.append(obs)
@@ -101,7 +101,7 @@ def test_lmi_switcher_through_the_env_gives_reproduce_numbers(paper_table, integ
     while not done:
         a, _ = pol.predict(obs)
         obs, r, te, tr, info = env.step(a)
-        c = info["cost"]
+        c = {k: info[f"cost_{k}"] for k in ("J_x", "J_e", "comm", "total")}
         assert r == pytest.approx(-c["total"] / 1000.0, rel=1e-15)
         jx, je, comm = jx + c["J_x"], je + c["J_e"], comm + c["comm"]
         seq.append(int(a))
@@ -200,18 +200,18 @@ def test_leader_profiles_and_noise():
     zero = {"initial_state": np.zeros(12)}
     calm = gym.make("coalenv/Platoon-v0")
     calm.reset(options=zero)
-    assert calm.step(7)[4]["cost"]["J_x"] == 0.0
+    assert calm.step(7)[4]["cost_J_x"] == 0.0
     brake = gym.make("coalenv/Platoon-v0", leader="brake", leader_amplitude=3.0, leader_period_s=8.0)
     brake.reset(options=zero)
-    costs = [brake.step(7)[4]["cost"]["J_x"] for _ in range(4)]
+    costs = [brake.step(7)[4]["cost_J_x"] for _ in range(4)]
     assert costs[0] == 0.0 and costs[1] == 0.0 and costs[2] > 0.0  # braking starts at t = 2 s
     opts = coalenv.env.EnvOptions(leader="brake", leader_amplitude=3.0, leader_period_s=8.0)
     np.testing.assert_array_equal(leader_profile(opts, np.array([1.9, 2.0, 3.9, 4.0, 5.9, 6.0])), [0, -3, -3, 3, 3, 0])
     noisy = gym.make("coalenv/Platoon-v0", process_noise=0.01)
     noisy.reset(seed=1, options=zero)
-    c1 = noisy.step(7)[4]["cost"]["J_x"]
+    c1 = noisy.step(7)[4]["cost_J_x"]
     noisy.reset(seed=2, options=zero)
-    c2 = noisy.step(7)[4]["cost"]["J_x"]
+    c2 = noisy.step(7)[4]["cost_J_x"]
     assert c1 > 0 and c2 > 0 and c1 != c2
 
 

@@ -56,7 +56,7 @@ def test_lmi_switcher_through_the_env_equals_the_closed_loop(case):
         a, _ = pol.predict(obs)
         obs, _, te, tr, info = env.step(a)
         seq.append(int(a))
-        jx += info["cost"]["J_x"]
+        jx += info["cost_J_x"]
         done = te or tr
     ref = run_closed_loop(table, lmi_chooser(table), x0, xhat0, env.unwrapped.horizon_steps)
     assert seq == ref.topologies

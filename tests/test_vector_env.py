@@ -32,11 +32,11 @@ def test_vector_env_equals_k_single_envs_with_autoreset(kw):
         for i, e in enumerate(envs):
             if done[i]:  # NEXT_STEP autoreset: this step resets, reward 0
                 o, r, te, tr = e.reset()[0], 0.0, False, False
-                assert iv["cost"]["total"][i] == 0.0 and iv["cost_total"][i] == 0.0
+                assert iv["cost_total"][i] == 0.0 and iv["cost_J_x"][i] == 0.0
                 resets += 1
             else:
                 o, r, te, tr, info = e.step(acts[i] if multi else int(acts[i]))
-                assert iv["cost"]["J_x"][i] == pytest.approx(info["cost"]["J_x"], rel=1e-12)
+                assert iv["cost_J_x"][i] == pytest.approx(info["cost_J_x"], rel=1e-12)
                 assert iv["topology"][i] == info["topology"]
             done[i] = te or tr
             np.testing.assert_allclose(ov[i], o, rtol=1e-12, atol=1e-13)
