@@ -233,7 +233,8 @@ class PlatoonCore:
             norm2 = float(xi @ xi)
             if not norm2 <= self._bound2:
                 raise ValueError(
-                    f"reset: the initial ‖[x; u; e]‖ = {math.sqrt(norm2):.4g} exceeds diverge_bound = {self.diverge_bound:g}"
+                    f"reset: the initial ‖[x; u; e]‖ = {math.sqrt(norm2):.4g} exceeds "
+                    f"diverge_bound = {self.diverge_bound:g}"
                 )
             self.xi[rows] = xi
             self.rho[rows] = float(e @ self.pbold @ e)
@@ -387,7 +388,9 @@ class PlatoonCore:
                 outputs = y[(q + 1) * n :] if self.readout is not None else None
                 car = vals[3:] if car_costs else None
                 truncated = k >= self.horizon_steps
-                return StepResult(row, mask, xi, jx, je, comm, total, False, truncated, rho, k, outputs, car, None, None)
+                return StepResult(
+                    row, mask, xi, jx, je, comm, total, False, truncated, rho, k, outputs, car, None, None
+                )
         res = self.advance(np.array([mask]), disturbance, np.array([row]), car_costs=car_costs)
         return StepResult(*(v if v is None else (v[0].tolist() if v.ndim == 1 else v[0]) for v in res))
 

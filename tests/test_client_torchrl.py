@@ -118,9 +118,7 @@ def test_pettingzoo_wrapper_parallel_env():
     pz.close()
 
 
-@pytest.mark.parametrize(
-    "mode", [AutoresetMode.DISABLED, AutoresetMode.SAME_STEP], ids=str
-)
+@pytest.mark.parametrize("mode", [AutoresetMode.DISABLED, AutoresetMode.SAME_STEP], ids=str)
 def test_gymwrapper_native_vector_env(plain, mode):
     torch.manual_seed(0)
     venv = gym.make_vec(ENV_ID, num_envs=4, vectorization_mode="vector_entry_point", autoreset_mode=mode, horizon_s=3.0)
