@@ -188,6 +188,9 @@ class PlatoonCore:
         self._fused = np.ascontiguousarray(np.concatenate(parts, axis=2))
         # the same with every car's own-cost Gramian after ΦᵀΦ, for `car_costs=True` (built when first asked)
         self._fused_car: np.ndarray | None = None
+        # many rows: ξ0 @ [Φᵀ | G_x | G_e | readout(Φ)]; ‖ξ_T‖² from ξ_T itself
+        batch = [m.phi_t, m.gram[:, 0], m.gram[:, 1]] + ([m.phi_t @ readout] if readout is not None else [])
+        self._fused_batch = np.ascontiguousarray(np.concatenate(batch, axis=2))
         # scalar copies for `advance_one`
         self._bound2 = self.diverge_bound**2
         self._comm = m.link_cost_period.tolist()
@@ -319,34 +322,57 @@ class PlatoonCore:
     ) -> StepResult:
         """Advance ``rows`` (all by default) ``steps`` plant steps (a period by default),
         row ``rows[j]`` with the certified topology ``masks[j]``."""
+        every = rows is None
         idx = _as_rows(rows, self.num_rows)
         r = idx.size
-        masks = np.broadcast_to(np.asarray(masks, dtype=np.int64), (r,))
+        masks = np.asarray(masks, dtype=np.int64)
+        if masks.shape != (r,):
+            masks = np.broadcast_to(masks, (r,))
         self.check_masks(masks)
         T = self.period_steps
         steps = T if steps is None else int(steps)
         if not 1 <= steps <= T:
             raise ValueError(f"steps: expected an integer in [1, {T}] but found {steps!r}")
-        xi0 = self.xi[idx]
+        xi0 = self.xi if every else self.xi[idx]
         m = self.model
         n = self.n_xi
         out_w = 0 if self.readout is None else self.readout.shape[2]
         groups = self._groups(masks)
         traj = rho_steps = car = None
         if disturbance is None and steps == T and self._closed_form_ok and not record:
-            fused, q = self._fused_for(car_costs)
-            y = np.empty((r, fused.shape[2]))
-            for mask, sel in groups:
-                if sel is None:
-                    y[:] = xi0 @ fused[mask]
-                else:
-                    y[sel] = xi0[sel] @ fused[mask]
-            vals = np.einsum("kji,ki->kj", y[:, : q * n].reshape(r, q, n), xi0)
-            jx, je, norm2 = vals[:, 0], vals[:, 1], vals[:, 2]
-            car = vals[:, 3:] if car_costs else None
-            xi = y[:, q * n : (q + 1) * n]
-            outputs = y[:, (q + 1) * n :] if out_w else None
-            rho = m.rho_a[masks] * self.rho[idx] + m.rho_b[masks]
+            # ξ0 @ [Φᵀ | G_x | G_e | readout], one product per topology present
+            fb = self._fused_batch
+            if groups[0][1] is None:
+                y = xi0 @ fb[groups[0][0]]
+                xs = xi0
+            else:  # rows sorted by topology: one gather in, one scatter out
+                order = np.concatenate([sel for _, sel in groups])
+                xs = xi0[order]
+                y = np.empty((r, fb.shape[2]))
+                a = 0
+                for mask, sel in groups:
+                    b = a + sel.size
+                    np.matmul(xs[a:b], fb[mask], out=y[a:b])
+                    a = b
+            q = np.empty((r, 3 + out_w + n))
+            q[:, 0] = np.einsum("ki,ki->k", y[:, n : 2 * n], xs)
+            q[:, 1] = np.einsum("ki,ki->k", y[:, 2 * n : 3 * n], xs)
+            q[:, 2] = np.einsum("ki,ki->k", y[:, :n], y[:, :n])
+            q[:, 3 : 3 + n] = y[:, :n]
+            q[:, 3 + n :] = y[:, 3 * n :]
+            if groups[0][1] is not None:
+                unsorted = np.empty_like(q)
+                unsorted[order] = q
+                q = unsorted
+            jx, je, norm2 = q[:, 0], q[:, 1], q[:, 2]
+            xi = q[:, 3 : 3 + n]
+            if car_costs:
+                car = np.empty((r, self.config.n_cars))
+                for mask, sel in groups:
+                    s_ = slice(None) if sel is None else sel
+                    car[s_] = np.einsum("ki,cij,kj->kc", xi0[s_], m.gram_car[mask], xi0[s_])
+            outputs = q[:, 3 + n :] if out_w else None
+            rho = m.rho_a[masks] * (self.rho if every else self.rho[idx]) + m.rho_b[masks]
         else:
             xi, acc, traj = self._run_steps(xi0, groups, disturbance, steps, record, r)
             norm2 = np.einsum("ki,ki->k", xi, xi)
@@ -356,9 +382,10 @@ class PlatoonCore:
                 car = acc @ self._owner_onehot
             outputs = self._readout_of(xi, groups, r) if out_w else None
             rho, rho_steps = self._rho_over(self.rho[idx], masks, steps, record)
-        comm = m.link_cost_period[masks] * (steps / T)
+        comm = m.link_cost_period[masks] if steps == T else m.link_cost_period[masks] * (steps / T)
+        k = (self.k if every else self.k[idx]) + steps
         return self._settle(
-            idx, masks, xi, jx, je, comm, norm2, rho, self.k[idx] + steps, outputs, car, traj, rho_steps
+            slice(None) if every else idx, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_steps
         )
 
     def advance_one(self, mask: int, disturbance: Disturbance | None = None, row: int = 0, car_costs: bool = False):
@@ -371,7 +398,7 @@ class PlatoonCore:
         if disturbance is None and self._closed_form_ok and 0 <= mask < self.n_topologies and self._valid[mask]:
             xi0 = self.xi[row]
             n = self.n_xi
-            fused, q = self._fused_for(car_costs)
+            fused, q = self._fused_for(True) if car_costs else (self._fused, 3)
             y = xi0 @ fused[mask]
             vals = np.dot(y[: q * n].reshape(q, n), xi0)
             jx, je, norm2, *_ = vals.tolist()
@@ -484,8 +511,8 @@ class PlatoonCore:
             rho = beta * rho + sigma
         return rho, rec
 
-    def _settle(self, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_steps) -> StepResult:
-        """The divergence and truncation rules; writes the rows' new state."""
+    def _settle(self, where, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_steps) -> StepResult:
+        """The divergence and truncation rules; writes the rows' new state (``where``: their index or slice)."""
         total = jx + je + comm
         diverged = ~((norm2 <= self._bound2) & (total < math.inf))
         if np.any(diverged):
@@ -502,10 +529,10 @@ class PlatoonCore:
                 for j in np.flatnonzero(diverged):
                     outputs[j] = xi[j] @ self.readout[masks[j]]
         truncated = (k >= self.horizon_steps) & ~diverged
-        self.xi[idx] = xi
-        self.rho[idx] = rho
-        self.k[idx] = k
-        self.topology[idx] = masks
+        self.xi[where] = xi
+        self.rho[where] = rho
+        self.k[where] = k
+        self.topology[where] = masks
         return StepResult(
             idx, masks, xi, jx, je, comm, total, diverged, truncated, rho, k, outputs, car, traj, rho_steps
         )

@@ -131,6 +131,9 @@ class PlatoonParallelEnv(ParallelEnv):
             dtype=float,
         )
         self._valid = self.model.valid.tolist()
+        # half of each own link's cost over a period, per topology and car
+        self._link_half = 0.5 * cfg.link_cost * cfg.period_steps * self._own_link_count
+        self._reward_scale = self.options.reward_scale
         self._rule = None
         self.np_random = np.random.default_rng()
         obs_space = spaces.Box(self._obs_low, self._obs_high, dtype=np.float64)
@@ -269,14 +272,14 @@ class PlatoonParallelEnv(ParallelEnv):
         self.topology_history = []
         top, rho = int(c.topology[0]), float(c.rho[0])
         cert = (self._certificate_bounds(), True) if self.options.info_certificate else None
-        zeros = np.zeros(self.config.n_cars)
+        zeros = [0.0] * self.config.n_cars
         return self._observations(c.read(0)), self._infos(
             step_info(self.model.labels, top, rho, certificate=cert), zeros
         )
 
-    def _infos(self, shared: dict[str, Any], own: np.ndarray) -> dict[str, dict[str, Any]]:
+    def _infos(self, shared: dict[str, Any], own: list[float]) -> dict[str, dict[str, Any]]:
         """One info dict per car: the team's keys and the car's own cost."""
-        return {a: {**shared, "own_cost": float(own[i])} for i, a in enumerate(self.agents)}
+        return {a: {**shared, "own_cost": c} for a, c in zip(self.agents, own)}
 
     def _certificate_bounds(self) -> np.ndarray:
         from .switching import SwitchingRule
@@ -311,14 +314,12 @@ class PlatoonParallelEnv(ParallelEnv):
         obs = self._observations(res.outputs)
         self.topology_history.append(mask)
         agents = self.agents
-        link_half = 0.5 * self.config.link_cost * self.config.period_steps * self._own_link_count[mask]
         # the divergence penalty is shared equally and charges no link cost
-        own = res.car_costs + (0.0 if res.diverged else link_half)
-        scale = self.options.reward_scale
+        own = (res.car_costs if res.diverged else res.car_costs + self._link_half[mask]).tolist()
         if self.reward_mode == "team":
-            rewards = dict.fromkeys(agents, -res.total / scale)
+            rewards = dict.fromkeys(agents, -res.total / self._reward_scale)
         else:
-            rewards = {a: -float(own[i]) / scale for i, a in enumerate(agents)}
+            rewards = {a: -c / self._reward_scale for a, c in zip(agents, own)}
         terms = dict.fromkeys(agents, res.diverged)
         truncs = dict.fromkeys(agents, res.truncated)
         shared = step_info(

@@ -29,7 +29,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .config import PlatoonConfig
-from .env import PlatoonEnv
+from .env import PlatoonEnv, observation_readout
 from .episode import (
     EnvOptions,
     check_reset_options,
@@ -40,7 +40,7 @@ from .episode import (
     sample_initial_state,
 )
 from .gains import GainTable
-from .observation import RHO_SCALE, U_SCALE, X_SCALE
+from .observation import RHO_SCALE
 
 
 def _autoreset_mode(value: Any) -> AutoresetMode:
@@ -110,6 +110,7 @@ class PlatoonVectorEnv(VectorEnv):
         self._started = False
         self._weights = 1 << np.arange(cfg.n_links)
         self._sl = self.observation_layout.slices
+        self._readout = observation_readout(self.observation_layout)
 
     # ------------------------------------------------------------ helpers
     def _reset_rows(self, idx: np.ndarray, given: tuple[np.ndarray, np.ndarray] | None = None) -> None:
@@ -129,14 +130,8 @@ class PlatoonVectorEnv(VectorEnv):
     def _observe(self, rows: np.ndarray | None = None) -> np.ndarray:
         c = self.core
         sel = slice(None) if rows is None else rows
-        xi = c.xi[sel]
-        nx, nu = self.config.n_x, self.config.n_u
         sl = self._sl
-        obs = np.empty((xi.shape[0], self.observation_layout.size))
-        obs[:, sl["xhat"]] = (xi[:, :nx] + xi[:, nx + nu :]) * X_SCALE
-        obs[:, sl["u"]] = xi[:, nx : nx + nu] * U_SCALE
-        if self.observation_layout.privileged:
-            obs[:, sl["x"]] = xi[:, :nx] * X_SCALE
+        obs = c.xi[sel] @ self._readout  # x̂, u (and x): one product
         rho = c.rho[sel]
         obs[:, sl["rho"].start] = rho * RHO_SCALE
         obs[:, sl["log_rho"].start] = np.log(rho + 1e-12) / 16.0
@@ -232,31 +227,40 @@ class PlatoonVectorEnv(VectorEnv):
                 f"step(): sub-envs {np.flatnonzero(pending).tolist()} have ended; with autoreset_mode DISABLED "
                 "reset them first with reset(options={'reset_mask': mask})"
             )
-        live = np.flatnonzero(~pending) if np.any(pending) else np.arange(K)
-        lm = masks[live]
+        any_pending = bool(np.any(pending))
+        live = np.flatnonzero(~pending) if any_pending else np.arange(K)
+        lm = masks[live] if any_pending else masks
         bad = ~self.model.valid[lm]
-        if np.any(bad) and opts.uncertified_action != "keep":
+        any_bad = bool(np.any(bad))
+        if any_bad and opts.uncertified_action != "keep":
             m = int(lm[np.flatnonzero(bad)[0]])
             raise ValueError(
                 f"actions: topology {m} was dropped by the design ({self.gain_table.dropped.get(m)}); "
                 "uncertified_action='keep' applies the current topology instead"
             )
-        applied = np.where(bad, c.topology[live], lm)
-        jx, je, comm, total = (np.zeros(K) for _ in range(4))
-        diverged = np.zeros(K, dtype=bool)
-        truncated = np.zeros(K, dtype=bool)
+        applied = np.where(bad, c.topology[live], lm) if any_bad else lm
         if live.size:
             dist = None
             if opts.disturbed:
                 dist = disturbance_for([self._rngs[i] for i in live], self.config, opts, c.k[live])
-            res = c.advance(applied, dist, live)
-            jx[live], je[live], comm[live], total[live] = res.J_x, res.J_e, res.comm, res.total
-            diverged[live], truncated[live] = res.diverged, res.truncated
-            self._replaced[live] = bad
-            self._requested[live] = lm
+            res = c.advance(applied, dist, live if any_pending else None)
+        if not any_pending:
+            jx, je, comm, total = res.J_x, res.J_e, res.comm, res.total
+            diverged, truncated = res.diverged, res.truncated
+            self._replaced[:] = bad
+            self._requested[:] = lm
+        else:
+            jx, je, comm, total = (np.zeros(K) for _ in range(4))
+            diverged = np.zeros(K, dtype=bool)
+            truncated = np.zeros(K, dtype=bool)
+            if live.size:
+                jx[live], je[live], comm[live], total[live] = res.J_x, res.J_e, res.comm, res.total
+                diverged[live], truncated[live] = res.diverged, res.truncated
+                self._replaced[live] = bad
+                self._requested[live] = lm
         finished = diverged | truncated
         final = None
-        if np.any(pending):  # NEXT_STEP: the ones that ended last step reset now
+        if any_pending:  # NEXT_STEP: the ones that ended last step reset now
             self._reset_rows(np.flatnonzero(pending))
         if self.autoreset_mode == AutoresetMode.SAME_STEP and np.any(finished):
             done = np.flatnonzero(finished)
