@@ -116,7 +116,9 @@ class PlatoonParallelEnv(ParallelEnv):
         n = cfg.n_cars
         self.possible_agents = [f"car_{i}" for i in range(1, n + 1)]
         self.agents: list[str] = []
-        self._own_links = [[k for k, p in enumerate(cfg.links) if i in p] for i in range(1, n + 1)]
+        self.own_links = [[k for k, p in enumerate(cfg.links) if i in p] for i in range(1, n + 1)]
+        """Every car's links (indices into ``config.links``), in the order of its action entries."""
+        self._own_links = self.own_links
         self.max_degree = max([1] + [len(v) for v in self._own_links])
         # which (car, slot) requests each link: link k = {a, b}
         self._slots = []

@@ -264,3 +264,49 @@ def test_short_horizon_observation_stays_in_the_space():
     obs, _ = env.reset(seed=0)
     obs, _, _, tr, _ = env.step(7)
     assert tr and env.observation_space.contains(obs)
+
+
+def test_lmi_switcher_through_every_env_gives_reproduce_numbers(paper_table):
+    """The paper's run through the plant-step path is bit for bit `coalenv reproduce`'s; the vector
+    and PettingZoo envs (closed form, one core) agree with it to round-off."""
+    from coalenv.experiment import reproduce
+
+    ref = reproduce(paper_table)["coalitional"]
+    steps = gym.make("coalenv/Platoon-v0", initial="paper", integrator="steps")
+    pol = LMISwitcher.from_env(steps)
+    obs, _ = steps.reset()
+    totals = {"J_x": 0.0, "J_e": 0.0, "comm": 0.0}
+    done = False
+    while not done:
+        obs, _, te, tr, info = steps.step(pol.predict(obs)[0])
+        for k in totals:
+            totals[k] += info[f"cost_{k}"]
+        done = te or tr
+    assert (totals["J_x"], totals["J_e"], totals["comm"]) == (ref.J_x, ref.J_e, ref.comm)
+
+    venv = gym.make_vec("coalenv/Platoon-v0", num_envs=3, vectorization_mode="vector_entry_point", initial="paper")
+    obs, _ = venv.reset(seed=0)
+    jx, seq = np.zeros(3), []
+    for _ in range(len(ref.topologies)):
+        a, _ = pol.predict(obs)
+        obs, _, te, tr, info = venv.step(a)
+        jx += info["cost_J_x"]
+        seq.append(int(a[0]))
+    assert seq == ref.topologies and tr.all()
+    np.testing.assert_allclose(jx, ref.J_x, rtol=1e-12)
+
+    penv = coalenv.parallel_env(initial="paper")
+    penv.reset(seed=0)
+    je, seq = 0.0, []
+    while penv.agents:
+        mask = int(pol.predict(penv.state())[0])
+        # every car asks for its links that are on in the switcher's topology
+        acts = {
+            a: np.array([mask >> k & 1 for k in own] + [0] * (penv.max_degree - len(own)))
+            for a, own in zip(penv.possible_agents, penv.own_links)
+        }
+        _, _, _, _, infos = penv.step(acts)
+        je += infos["car_1"]["cost_J_e"]
+        seq.append(infos["car_1"]["topology"])
+    assert seq == ref.topologies
+    assert je == pytest.approx(ref.J_e, rel=1e-12)
