@@ -351,9 +351,9 @@ def scaling_markdown(result: dict[str, Any]) -> str:
 
 
 def plot_scaling(result: dict[str, Any], path: Path) -> Path:
-    from coalenv.plotting import _pyplot
+    from coalenv.plotting import pyplot_module
 
-    plt = _pyplot()
+    plt = pyplot_module()
     rows = result["rows"]
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
     dn = [r["n_cars"] for r in rows if r.get("design")]

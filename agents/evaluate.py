@@ -259,9 +259,9 @@ def run_platoon(doc: dict[str, Any]):
 
 
 def plot_evaluation(doc: dict[str, Any], outdir: str | Path) -> list[Path]:
-    from coalenv.plotting import _pyplot
+    from coalenv.plotting import pyplot_module
 
-    plt = _pyplot()
+    plt = pyplot_module()
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     pol = doc["policies"]

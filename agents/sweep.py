@@ -1206,9 +1206,9 @@ def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], outdir: Path) -> list[P
     combination of the other variables, error bars the std across seeds."""
     if not sweep.group_vars or not any(r[sweep.metric] is not None for r in rows):
         return []
-    from coalenv.plotting import _pyplot
+    from coalenv.plotting import pyplot_module
 
-    plt = _pyplot()
+    plt = pyplot_module()
     outdir.mkdir(parents=True, exist_ok=True)
     m = next(x for x in TABLE_METRICS if x[0] == sweep.metric)
     paths = []

@@ -20,10 +20,10 @@ from coalenv.core import PlatoonCore
 from coalenv.episode import EnvOptions
 from coalenv.switching import SwitchingRule
 
-from .policies import _Policy
+from .policies import Policy
 
 
-class LookaheadOracle(_Policy):
+class LookaheadOracle(Policy):
     """Try every topology for ``depth`` periods, then follow the LMI switcher.
 
     Parameters

@@ -22,7 +22,7 @@ from coalenv.topology import check_mask, n_topologies
 ACTION_FORMATS = ("discrete", "multibinary")
 
 
-class _Policy:
+class Policy:
     """Shared batching and action formatting."""
 
     def __init__(self, config: PlatoonConfig, layout: ObservationLayout, action_format: str) -> None:
@@ -78,7 +78,7 @@ class _Policy:
         return (actions[0] if single else actions), state
 
 
-class LMISwitcher(_Policy):
+class LMISwitcher(Policy):
     """The paper's Algorithm: pick the topology with the smallest ``r_Λ``.
 
     ``r_Λ = max over the box around E(𝐏, x̂, ρ) of ξᵀ P_Λ ξ + κ c |Λ|``,
@@ -112,7 +112,7 @@ class LMISwitcher(_Policy):
         return self.rule.choose(f["xhat"][i], f["u"][i], float(f["rho"][i]), int(f["topology"][i]))
 
 
-class FixedTopology(_Policy):
+class FixedTopology(Policy):
     """Always the same topology: ``centralized`` (all links), ``decentralized`` (none), or any mask."""
 
     def __init__(
@@ -144,7 +144,7 @@ class FixedTopology(_Policy):
         return self.mask
 
 
-class RandomTopology(_Policy):
+class RandomTopology(Policy):
     """A certified topology drawn uniformly at every decision (seeded)."""
 
     def __init__(

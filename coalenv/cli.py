@@ -110,9 +110,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             except OSError as exc:
                 raise OSError(f"{path}: cannot create the output folder ({exc.strerror or exc})") from None
     if args.plots:
-        from .plotting import _pyplot
+        from .plotting import pyplot_module
 
-        _pyplot()  # fail before the run when matplotlib is missing
+        pyplot_module()  # fail before the run when matplotlib is missing
     config = _load_config(args.config)
     table = GainTable.load(args.table, config) if args.table else design_gains(config, progress=True)
     results = reproduce(table, horizon_s=args.horizon, worst_case=args.worst_case)

@@ -85,7 +85,7 @@ class TopologyGains:
 
 
 # ------------------------------------------------------------------ helpers
-def _controller_matrices(p: Plant) -> tuple[np.ndarray, np.ndarray]:
+def controller_matrices(p: Plant) -> tuple[np.ndarray, np.ndarray]:
     nx, nu = p.B.shape
     az = np.zeros((nx + nu, nx + nu))
     az[:nx, :nx] = p.A
@@ -95,7 +95,7 @@ def _controller_matrices(p: Plant) -> tuple[np.ndarray, np.ndarray]:
     return az, bz
 
 
-def _q_diag(config: PlatoonConfig, with_e: bool) -> np.ndarray:
+def q_diag(config: PlatoonConfig, with_e: bool) -> np.ndarray:
     parts = [np.full(config.n_x, config.q_x), np.full(config.n_u, config.r)]
     if with_e:
         parts.append(np.full(config.n_x, config.q_e))
@@ -304,9 +304,9 @@ def design_controller(config: PlatoonConfig, mask: int, options: DesignOptions):
     """Theorem 1.  Returns ``(status, K (N, 4N), Pz (4N, 4N), time)``."""
     p = plant(config)
     mk = topology_masks(mask, config)
-    az, bz = _controller_matrices(p)
+    az, bz = controller_matrices(p)
     nz = az.shape[0]
-    qs = _q_diag(config, with_e=False) / options.scale
+    qs = q_diag(config, with_e=False) / options.scale
     qh = np.diag(np.sqrt(qs))
     prob = Problem()
     w_var = prob.symmetric(mk["W"])
@@ -411,7 +411,7 @@ def design_analysis(config: PlatoonConfig, mask: int, kx, ku, gain_l, options: D
     mk = topology_masks(mask, config)
     a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
     amat = closed_loop_matrix(p, a_lam, b_lam, kx, ku, gain_l)
-    q_full = _q_diag(config, with_e=True)
+    q_full = q_diag(config, with_e=True)
     if options.analysis == "lyapunov" or (options.analysis == "auto" and bool(mk["P"].all())):
         t0 = time.perf_counter()
         pmat = solve_discrete_lyapunov(amat.T, (1.0 + options.analysis_margin) * np.diag(q_full))
@@ -432,9 +432,9 @@ def design_analysis(config: PlatoonConfig, mask: int, kx, ku, gain_l, options: D
 # ------------------------------------------------------------- verification
 def theorem1_margin(config: PlatoonConfig, k: np.ndarray, pz: np.ndarray) -> tuple[float, np.ndarray]:
     """Relative λ_min of ``𝒫 - A_clᵀ𝒫A_cl - Q`` (Theorem 1 in Lyapunov form) and ``A_cl``."""
-    az, bz = _controller_matrices(plant(config))
+    az, bz = controller_matrices(plant(config))
     acl = az + bz @ k
-    qz = np.diag(_q_diag(config, with_e=False))
+    qz = np.diag(q_diag(config, with_e=False))
     return _rel_min_eig(pz - acl.T @ pz @ acl - qz), acl
 
 
@@ -490,7 +490,7 @@ def verify_topology(config: PlatoonConfig, g: TopologyGains, structured_p: bool 
     # analysis (the certificate used online)
     a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
     amat = closed_loop_matrix(p, a_lam, b_lam, g.Kx, g.Ku, g.L)
-    qd = _q_diag(config, with_e=True)
+    qd = q_diag(config, with_e=True)
     lyap = amat.T @ g.P @ amat - g.P + np.diag(qd)
     lmax = float(np.linalg.eigvalsh(0.5 * (lyap + lyap.T))[-1])
     margins["analysis"] = -lmax / float(qd.min())
@@ -526,7 +526,7 @@ def controller_key(config: PlatoonConfig, mask: int, options: DesignOptions) -> 
 
     p = plant(config)
     mk = topology_masks(mask, config)
-    az, bz = _controller_matrices(p)
+    az, bz = controller_matrices(p)
     # the retry policy decides which solution is kept, so it is part of the key
     opts = [
         options.scale,
@@ -536,7 +536,7 @@ def controller_key(config: PlatoonConfig, mask: int, options: DesignOptions) -> 
         CONTROLLER_RETRY_FACTOR,
         CONTROLLER_TOL,
     ]
-    return digest("controller", DESIGN_VERSION, az, bz, _q_diag(config, False), mk["W"], mk["Y"], opts,
+    return digest("controller", DESIGN_VERSION, az, bz, q_diag(config, False), mk["W"], mk["Y"], opts,
                   _solver_fingerprint("controller"))  # fmt: skip
 
 
@@ -560,7 +560,7 @@ def analysis_key(config: PlatoonConfig, mask: int, amat: np.ndarray, options: De
 
     mk = topology_masks(mask, config)
     opts = [options.scale, options.analysis_margin, options.tol, options.max_iter, options.analysis]
-    return digest("analysis", DESIGN_VERSION, amat, _q_diag(config, True), mk["P"], opts,
+    return digest("analysis", DESIGN_VERSION, amat, q_diag(config, True), mk["P"], opts,
                   _solver_fingerprint("analysis"))  # fmt: skip
 
 

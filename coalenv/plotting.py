@@ -16,7 +16,7 @@ _STYLE = {
 }
 
 
-def _pyplot():
+def pyplot_module():
     try:
         import matplotlib
 
@@ -29,7 +29,7 @@ def _pyplot():
 
 def plot_reproduction(results: dict[str, Trajectory], outdir: str | Path, config) -> list[Path]:
     """Write distance error, relative speed, acceleration and topology timeline PNGs."""
-    plt = _pyplot()
+    plt = pyplot_module()
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     n = config.n_cars

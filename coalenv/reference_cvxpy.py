@@ -13,7 +13,7 @@ import numpy as np
 
 from .closedloop import closed_loop_matrix, masked_plant
 from .config import DesignOptions, PlatoonConfig
-from .design import _controller_matrices, _q_diag, observer_data
+from .design import controller_matrices, observer_data, q_diag
 from .lmi import DEFAULT_SETTINGS
 from .model import plant
 from .topology import masks as topology_masks
@@ -36,9 +36,9 @@ def controller_cvxpy(config: PlatoonConfig, mask: int, options: DesignOptions) -
 
     p = plant(config)
     mk = topology_masks(mask, config)
-    az, bz = _controller_matrices(p)
+    az, bz = controller_matrices(p)
     nz, nu = az.shape[0], config.n_u
-    qh = np.diag(np.sqrt(_q_diag(config, with_e=False) / options.scale))
+    qh = np.diag(np.sqrt(q_diag(config, with_e=False) / options.scale))
     w = cp.Variable((nz, nz), symmetric=True)
     y = cp.Variable((nu, nz))
     acl = az @ w + bz @ y
@@ -100,7 +100,7 @@ def analysis_cvxpy(config: PlatoonConfig, mask: int, kx, ku, gain_l, options: De
     a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
     amat = closed_loop_matrix(p, a_lam, b_lam, kx, ku, gain_l)
     n = amat.shape[0]
-    qs = np.diag(_q_diag(config, with_e=True)) / options.scale
+    qs = np.diag(q_diag(config, with_e=True)) / options.scale
     pv = cp.Variable((n, n), symmetric=True)
     lmi = -(amat.T @ pv @ amat - pv) - (1 + options.analysis_margin) * qs
     cons = [_sym_psd(lmi, 0.0), cp.multiply(~mk["P"], pv) == 0]

@@ -14,7 +14,7 @@ from coalenv.design import (
     OBSERVER_TOL,
     DesignError,
     VerificationError,
-    _controller_matrices,
+    controller_matrices,
     design_all,
     design_topology,
     verify_topology,
@@ -36,7 +36,7 @@ def one_car():
 def test_one_car_controller_is_the_riccati_optimum(one_car):
     """With no structure, max trace(W) gives the LQR certificate of the z-system."""
     cfg, g = one_car
-    az, bz = _controller_matrices(plant(cfg))
+    az, bz = controller_matrices(plant(cfg))
     q = np.diag([1.0, 1.0, 1.0, 0.1])
     p_are = sl.solve_discrete_are(az, bz, q, 1e-10 * np.eye(1))
     k_are = -np.linalg.solve(bz.T @ p_are @ bz, bz.T @ p_are @ az)
