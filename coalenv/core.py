@@ -290,6 +290,20 @@ class PlatoonCore:
         xi = self.xi if rows is None else self.xi[rows]
         return xi[..., :nx] + xi[..., nxu:]
 
+    def state_of(self, row: int = 0) -> dict:
+        """Row ``row`` as a dict of copies: true state ``x``, estimate ``xhat``, input ``u``, ``rho``,
+        ``topology`` and step ``k``."""
+        nx, nu = self.config.n_x, self.config.n_u
+        xi = self.xi[row]
+        return {
+            "x": xi[:nx].copy(),
+            "xhat": self.xhat(row).copy(),
+            "u": xi[nx : nx + nu].copy(),
+            "rho": float(self.rho[row]),
+            "topology": int(self.topology[row]),
+            "k": int(self.k[row]),
+        }
+
     def read(self, rows: int | np.ndarray | None = None) -> np.ndarray:
         """The readout of the current state of ``rows`` (all by default; one row given as an int: 1-D)."""
         if self.readout is None:

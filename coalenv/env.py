@@ -249,17 +249,7 @@ class PlatoonEnv(gym.Env):
     @property
     def state(self) -> dict[str, Any]:
         """The true state ``x``, estimate ``x̂``, input ``u``, ``ρ``, topology and step (copies)."""
-        nx, nu = self.config.n_x, self.config.n_u
-        c = self.core
-        xi = c.xi[0]
-        return {
-            "x": xi[:nx].copy(),
-            "xhat": c.xhat(0).copy(),
-            "u": xi[nx : nx + nu].copy(),
-            "rho": float(c.rho[0]),
-            "topology": int(c.topology[0]),
-            "k": int(c.k[0]),
-        }
+        return self.core.state_of(0)
 
     # --------------------------------------------------------------- API
     def reset(self, *, seed: int | None = None, options: dict | None = None):

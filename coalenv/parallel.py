@@ -377,14 +377,4 @@ class _RenderView:
 
     @property
     def state(self) -> dict[str, Any]:
-        c = self._env.core
-        nx, nu = self.config.n_x, self.config.n_u
-        xi = c.xi[0]
-        return {
-            "x": xi[:nx].copy(),
-            "xhat": c.xhat(0).copy(),
-            "u": xi[nx : nx + nu].copy(),
-            "rho": float(c.rho[0]),
-            "topology": int(c.topology[0]),
-            "k": int(c.k[0]),
-        }
+        return self._env.core.state_of(0)
