@@ -63,6 +63,7 @@ import numpy as np
 import yaml
 
 from coalenv.config import ConfigError, PlatoonConfig
+from coalenv.errors import SweepError
 
 from .common import ALGOS, ENV_IDS, MULTI_AGENT_ID, RunConfig
 
@@ -139,10 +140,6 @@ DEFAULT_TRIAL: dict[str, Any] = {
     "platoon": {},
     "env": {},
 }
-
-
-class SweepError(RuntimeError):
-    """A sweep could not run (Ray missing, cluster unreachable, output folder taken)."""
 
 
 # --------------------------------------------------------------------------- the spec

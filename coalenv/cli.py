@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from .config import ANALYSIS_METHODS, OBSERVER_METHODS, DesignOptions, PlatoonConfig
+from .errors import CoalenvError
 from .switching import WORST_CASE_METHODS
 
 #: Longest horizon `coalenv reproduce` accepts [s] (1000 s takes about 4 s).
@@ -201,8 +202,11 @@ def main(argv: list[str] | None = None, extra=None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
-    except (ValueError, TypeError, RuntimeError, OSError, ImportError) as exc:
-        print(f"coalenv {args.command}: error: {exc}", file=sys.stderr)
+    except (CoalenvError, ValueError, TypeError, RuntimeError, OSError, ImportError) as exc:
+        # a user error (bad input, unusable file, missing extra): one line; anything else is a bug
+        # and keeps its traceback
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"coalenv {args.command}: error: {msg}", file=sys.stderr)
         return 2
 
 

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .errors import ConfigError, UnknownKeyError
+
 #: The paper's initial condition (section 6), car by car: [Δd_i, Δv_i, a_i].
 PAPER_X0: tuple[tuple[float, float, float], ...] = (
     (5.0, 4.5, 2.5),
@@ -27,18 +29,6 @@ PAPER_X0: tuple[tuple[float, float, float], ...] = (
 )
 #: The paper's initial estimation error on every acceleration a_i [m/s^2].
 PAPER_ACCEL_ERROR = 10.0
-
-
-class ConfigError(ValueError):
-    """A configuration value is out of its valid range or unknown."""
-
-
-class UnknownKeyError(ConfigError, TypeError):
-    """An unknown configuration key or keyword argument.
-
-    A `TypeError`, as Python raises for an unexpected keyword argument (the
-    convention that clients such as TorchRL probe for), and a `ConfigError`.
-    """
 
 
 def _finite(name: str, value: Any) -> float:

@@ -30,21 +30,13 @@ import numpy as np
 
 from .closedloop import closed_loop_matrix, masked_plant
 from .config import DesignOptions, PlatoonConfig
+from .errors import VerificationError
 from .lmi import Problem, stage_settings
 from .model import Plant, observer_matrix, plant
 from .stagecache import StageCache, digest
 from .topology import check_mask, coalition_labels, n_topologies
 from .topology import coalitions as _coalitions
 from .topology import masks as topology_masks
-
-
-class DesignError(RuntimeError):
-    """The design cannot produce a usable table (e.g. Assumption 1 fails)."""
-
-
-class VerificationError(ValueError):
-    """A gain set fails its numpy certificate check."""
-
 
 #: Relative tolerances of the numpy verification of each LMI.
 CONTROLLER_TOL = 1e-7

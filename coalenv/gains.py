@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from .config import DESIGN_FIELDS, DESIGN_VERSION, DesignOptions, PlatoonConfig
-from .design import DesignError, TopologyGains, VerificationError, design_all, verify_topology
+from .design import TopologyGains, design_all, verify_topology
+from .errors import DesignError, GainTableError, VerificationError
 from .topology import n_links_on, n_topologies, paper_name
 
 FORMAT_VERSION = 1
@@ -45,10 +46,6 @@ def fingerprint(config: PlatoonConfig, options: DesignOptions) -> str:
     }
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:32]
-
-
-class GainTableError(ValueError):
-    """A gain-table file is corrupt, truncated, or made for another config."""
 
 
 @dataclass

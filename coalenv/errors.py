@@ -1,0 +1,70 @@
+"""coalenv's errors: one base class for everything that is the user's input, not a bug.
+
+`CoalenvError` is the base of every error coalenv raises on purpose for bad
+input, an unusable file, or a run that cannot go on. Each subclass also
+derives from the builtin exception that Python's conventions expect there
+(`ValueError` for a bad value, `TypeError` for an unknown keyword or a wrong
+type, `FileExistsError` for a folder that is taken), so ``except ValueError``
+keeps working. The command-line tools print these as one line and exit with
+status 2; any other exception is a bug and is shown with its traceback.
+"""
+
+from __future__ import annotations
+
+
+class CoalenvError(Exception):
+    """Base of every user-facing coalenv error (bad input, unusable file, run that cannot go on)."""
+
+
+class ConfigError(CoalenvError, ValueError):
+    """A configuration value is out of its valid range or of the wrong kind."""
+
+
+class UnknownKeyError(ConfigError, TypeError):
+    """An unknown configuration key or keyword argument.
+
+    A `TypeError`, as Python raises for an unexpected keyword argument (the
+    convention that clients such as TorchRL probe for), and a `ConfigError`.
+    """
+
+
+class ConfigTypeError(ConfigError, TypeError):
+    """A configuration value of the wrong type (a bool where a number is expected, ...)."""
+
+
+class DesignError(CoalenvError, RuntimeError):
+    """The design cannot produce a usable table (e.g. Assumption 1 fails)."""
+
+
+class VerificationError(CoalenvError, ValueError):
+    """A gain set fails its numpy certificate check."""
+
+
+class GainTableError(CoalenvError, ValueError):
+    """A gain-table file is corrupt, truncated, or made for another config."""
+
+
+class SweepError(CoalenvError, RuntimeError):
+    """A sweep could not run (Ray missing, cluster unreachable, output folder taken)."""
+
+
+class RunFolderError(CoalenvError, FileExistsError):
+    """An output folder or file is taken by another run, or its path cannot hold what is written."""
+
+
+class CheckpointError(CoalenvError, RuntimeError):
+    """No checkpoint can be resumed from, or a resume would not be exact."""
+
+
+__all__ = [
+    "CheckpointError",
+    "CoalenvError",
+    "ConfigError",
+    "ConfigTypeError",
+    "DesignError",
+    "GainTableError",
+    "RunFolderError",
+    "SweepError",
+    "UnknownKeyError",
+    "VerificationError",
+]
