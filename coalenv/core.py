@@ -104,6 +104,9 @@ class StepResult(NamedTuple):
     """``ρ`` at every plant step of the period, ``(R, steps)`` (``record=True``)."""
 
 
+_new_tuple = tuple.__new__
+
+
 def _as_rows(rows: int | np.ndarray | None, k: int) -> np.ndarray:
     if rows is None:
         return np.arange(k)
@@ -180,14 +183,14 @@ class PlatoonCore:
                     f"readout: expected shape ({n}, E) or ({self.n_topologies}, {n}, E) but found {readout.shape}"
                 )
         self.readout = readout
+        # one readout for every topology (given 2-D): read() needs no grouping
+        self._readout_shared = None if readout is None or readout.strides[0] else readout[0]
         # ξ0 @ fused[mask] = [G_x ξ0 | G_e ξ0 | ΦᵀΦ ξ0 | ξ_T | readout(ξ_T)]: the period's one product
         phi_phi = np.einsum("mij,mkj->mik", m.phi_t, m.phi_t)
         parts = [m.gram[:, 0], m.gram[:, 1], phi_phi, m.phi_t]
         if readout is not None:
             parts.append(m.phi_t @ readout)
         self._fused = np.ascontiguousarray(np.concatenate(parts, axis=2))
-        # the same with every car's own-cost Gramian after ΦᵀΦ, for `car_costs=True` (built when first asked)
-        self._fused_car: np.ndarray | None = None
         # many rows: ξ0 @ [Φᵀ | G_x | G_e | readout(Φ)]; ‖ξ_T‖² from ξ_T itself
         batch = [m.phi_t, m.gram[:, 0], m.gram[:, 1]] + ([m.phi_t @ readout] if readout is not None else [])
         self._fused_batch = np.ascontiguousarray(np.concatenate(batch, axis=2))
@@ -196,8 +199,13 @@ class PlatoonCore:
         self._comm = m.link_cost_period.tolist()
         self._rho_a = m.rho_a.tolist()
         self._rho_b = m.rho_b.tolist()
-        self._valid = m.valid.tolist()
         self._closed_form_ok = integrator == "auto"
+        # `advance_one`'s fast path: the fused matrix of every certified topology, by mask
+        self._one = {int(mk): self._fused[mk] for mk in np.flatnonzero(m.valid)} if self._closed_form_ok else {}
+        self._has_readout = readout is not None
+        self._all_valid = bool(m.valid.all())
+        self._one_car_cache: dict[int, np.ndarray] | None = None
+        self._q_car = 3 + cfg.n_cars
         nxu = cfg.n_x + cfg.n_u
         self._nxu = nxu
         self._owner_onehot = (m.owner[:, None] == np.arange(cfg.n_cars)[None, :]).astype(float)
@@ -311,11 +319,16 @@ class PlatoonCore:
         if isinstance(rows, (int, np.integer)):
             return self.xi[rows] @ self.readout[self.topology[rows]]
         idx = _as_rows(rows, self.num_rows)
-        return np.einsum("ki,kij->kj", self.xi[idx], self.readout[self.topology[idx]])
+        if self._readout_shared is not None:
+            return self.xi[idx] @ self._readout_shared
+        return self._readout_of(self.xi[idx], self._groups(*self._sort(self.topology[idx])), idx.size)
 
     # ------------------------------------------------------------- advance
     def check_masks(self, masks: np.ndarray) -> None:
         """Raise unless every mask is a certified topology of the table."""
+        if masks.size and masks.min() >= 0 and masks.max() < self.n_topologies:
+            if self._all_valid or self.model.valid[masks].all():
+                return
         bad = (masks < 0) | (masks >= self.n_topologies)
         if not np.any(bad):
             bad = ~self.model.valid[masks]
@@ -349,45 +362,19 @@ class PlatoonCore:
             raise ValueError(f"steps: expected an integer in [1, {T}] but found {steps!r}")
         xi0 = self.xi if every else self.xi[idx]
         m = self.model
-        n = self.n_xi
         out_w = 0 if self.readout is None else self.readout.shape[2]
-        groups = self._groups(masks)
+        order, spans = self._sort(masks)
         traj = rho_steps = car = None
         if disturbance is None and steps == T and self._closed_form_ok and not record:
-            # ξ0 @ [Φᵀ | G_x | G_e | readout], one product per topology present
-            fb = self._fused_batch
-            if groups[0][1] is None:
-                y = xi0 @ fb[groups[0][0]]
-                xs = xi0
-            else:  # rows sorted by topology: one gather in, one scatter out
-                order = np.concatenate([sel for _, sel in groups])
-                xs = xi0[order]
-                y = np.empty((r, fb.shape[2]))
-                a = 0
-                for mask, sel in groups:
-                    b = a + sel.size
-                    np.matmul(xs[a:b], fb[mask], out=y[a:b])
-                    a = b
-            q = np.empty((r, 3 + out_w + n))
-            q[:, 0] = np.einsum("ki,ki->k", y[:, n : 2 * n], xs)
-            q[:, 1] = np.einsum("ki,ki->k", y[:, 2 * n : 3 * n], xs)
-            q[:, 2] = np.einsum("ki,ki->k", y[:, :n], y[:, :n])
-            q[:, 3 : 3 + n] = y[:, :n]
-            q[:, 3 + n :] = y[:, 3 * n :]
-            if groups[0][1] is not None:
-                unsorted = np.empty_like(q)
-                unsorted[order] = q
-                q = unsorted
-            jx, je, norm2 = q[:, 0], q[:, 1], q[:, 2]
-            xi = q[:, 3 : 3 + n]
+            xi, jx, je, norm2, outputs = self._closed_form(xi0, order, spans, out_w)
             if car_costs:
                 car = np.empty((r, self.config.n_cars))
-                for mask, sel in groups:
+                for mask, sel in self._groups(order, spans):
                     s_ = slice(None) if sel is None else sel
                     car[s_] = np.einsum("ki,cij,kj->kc", xi0[s_], m.gram_car[mask], xi0[s_])
-            outputs = q[:, 3 + n :] if out_w else None
             rho = m.rho_a[masks] * (self.rho if every else self.rho[idx]) + m.rho_b[masks]
         else:
+            groups = self._groups(order, spans)
             xi, acc, traj = self._run_steps(xi0, groups, disturbance, steps, record, r)
             norm2 = np.einsum("ki,ki->k", xi, xi)
             jx = acc[:, : self._nxu].sum(axis=1)
@@ -409,56 +396,116 @@ class PlatoonCore:
         Python scalars (one matrix product and one dot; about 3x faster than
         `advance` for one row); every other case goes through `advance`.
         """
-        if disturbance is None and self._closed_form_ok and 0 <= mask < self.n_topologies and self._valid[mask]:
+        fused = None if disturbance is not None else (self._one_car() if car_costs else self._one).get(mask)
+        if fused is not None:
             xi0 = self.xi[row]
+            y = xi0 @ fused
             n = self.n_xi
-            fused, q = self._fused_for(True) if car_costs else (self._fused, 3)
-            y = xi0 @ fused[mask]
+            q = self._q_car if car_costs else 3
             vals = np.dot(y[: q * n].reshape(q, n), xi0)
-            jx, je, norm2, *_ = vals.tolist()
+            jx, je, norm2 = vals[:3].tolist() if car_costs else vals.tolist()
             comm = self._comm[mask]
             total = jx + je + comm
             if norm2 <= self._bound2 and total < math.inf:  # not diverged: nothing to settle
-                k = int(self.k[row]) + self.period_steps
+                k = self.k.item(row) + self.period_steps
                 xi = y[q * n : (q + 1) * n]
-                rho = self._rho_a[mask] * float(self.rho[row]) + self._rho_b[mask]
+                rho = self._rho_a[mask] * self.rho.item(row) + self._rho_b[mask]
                 self.xi[row] = xi
                 self.rho[row] = rho
                 self.k[row] = k
                 self.topology[row] = mask
-                outputs = y[(q + 1) * n :] if self.readout is not None else None
-                car = vals[3:] if car_costs else None
-                truncated = k >= self.horizon_steps
-                return StepResult(
-                    row, mask, xi, jx, je, comm, total, False, truncated, rho, k, outputs, car, None, None
+                # the tuple itself, as StepResult(...) makes it, without its Python-level __new__
+                return _new_tuple(
+                    StepResult,
+                    (
+                        row,
+                        mask,
+                        xi,
+                        jx,
+                        je,
+                        comm,
+                        total,
+                        False,
+                        k >= self.horizon_steps,
+                        rho,
+                        k,
+                        y[(q + 1) * n :] if self._has_readout else None,
+                        vals[3:] if car_costs else None,
+                        None,
+                        None,
+                    ),
                 )
         res = self.advance(np.array([mask]), disturbance, np.array([row]), car_costs=car_costs)
         return StepResult(*(v if v is None else (v[0].tolist() if v.ndim == 1 else v[0]) for v in res))
 
     # ------------------------------------------------------------ internals
-    def _fused_for(self, car_costs: bool) -> tuple[np.ndarray, int]:
-        """The period's fused matrix and its number of quadratic-form blocks (3, or 3 + N with car costs)."""
-        if not car_costs:
-            return self._fused, 3
-        if self._fused_car is None:
+    def _one_car(self) -> dict[int, np.ndarray]:
+        """`advance_one`'s fused matrices with every car's own-cost Gramian after ΦᵀΦ (built when first asked)."""
+        if self._one_car_cache is None:
             n = self.n_xi
             f = self._fused
             gc = [self.model.gram_car[:, c] for c in range(self.config.n_cars)]
-            self._fused_car = np.ascontiguousarray(np.concatenate([f[:, :, : 3 * n], *gc, f[:, :, 3 * n :]], axis=2))
-        return self._fused_car, 3 + self.config.n_cars
+            fc = np.ascontiguousarray(np.concatenate([f[:, :, : 3 * n], *gc, f[:, :, 3 * n :]], axis=2))
+            self._one_car_cache = {mk: fc[mk] for mk in self._one}
+        return self._one_car_cache
+
+    def _sort(self, masks: np.ndarray) -> tuple[np.ndarray | None, list[tuple[int, int, int]]]:
+        """Rows sorted by topology: ``(order, [(mask, start, stop), ...])`` over the sorted rows;
+        ``order`` is None when every row has the same topology."""
+        r = masks.size
+        if r == 0:
+            return None, []
+        first = int(masks[0])
+        if (masks == first).all():
+            return None, [(first, 0, r)]
+        # a stable sort of small integers is a radix sort: int16 keys when the masks fit
+        key = masks.astype(np.int16) if self.n_topologies <= 1 << 15 else masks
+        order = np.argsort(key, kind="stable")
+        counts = np.bincount(masks, minlength=self.n_topologies).tolist()
+        spans = []
+        a = 0
+        for mask, c in enumerate(counts):
+            if c:
+                spans.append((mask, a, a + c))
+                a += c
+        return order, spans
 
     @staticmethod
-    def _groups(masks: np.ndarray) -> list[tuple[int, np.ndarray | None]]:
-        """``(mask, positions)`` per topology present; positions None when there is one."""
-        first = masks[0]
-        if np.all(masks == first):
-            return [(int(first), None)]
-        order = np.argsort(masks, kind="stable")
-        sm = masks[order]
-        cuts = np.flatnonzero(sm[1:] != sm[:-1]) + 1
-        starts = np.concatenate([[0], cuts])
-        ends = np.concatenate([cuts, [sm.size]])
-        return [(int(sm[a]), order[a:b]) for a, b in zip(starts, ends)]
+    def _groups(order: np.ndarray | None, spans) -> list[tuple[int, np.ndarray | None]]:
+        """``(mask, row positions)`` per topology present; positions None when there is one."""
+        if order is None:
+            return [(mask, None) for mask, _, _ in spans]
+        return [(mask, order[a:b]) for mask, a, b in spans]
+
+    def _closed_form(self, xi0: np.ndarray, order: np.ndarray | None, spans, out_w: int):
+        """A full undisturbed period of many rows: ``ξ0 @ [Φᵀ | G_x | G_e | readout(Φ)]``, one
+        product per topology over the rows sorted by topology, then the quadratic forms on the
+        sorted rows and one scatter back of what the caller needs."""
+        fb = self._fused_batch
+        n = self.n_xi
+        r = xi0.shape[0]
+        if order is None:
+            xs = xi0
+            y = xi0 @ fb[spans[0][0]]
+        else:
+            xs = np.take(xi0, order, axis=0)
+            y = np.empty((r, fb.shape[2]))
+            for mask, a, b in spans:
+                np.matmul(xs[a:b], fb[mask], out=y[a:b])
+        jx = np.einsum("ki,ki->k", y[:, n : 2 * n], xs)
+        je = np.einsum("ki,ki->k", y[:, 2 * n : 3 * n], xs)
+        norm2 = np.einsum("ki,ki->k", y[:, :n], y[:, :n])
+        if order is None:
+            return y[:, :n], jx, je, norm2, (y[:, 3 * n :] if out_w else None)
+        xi = np.empty((r, n))
+        xi[order] = y[:, :n]
+        outputs = None
+        if out_w:
+            outputs = np.empty((r, out_w))
+            outputs[order] = y[:, 3 * n :]
+        q = np.empty((3, r))
+        q[:, order] = (jx, je, norm2)
+        return xi, q[0], q[1], q[2], outputs
 
     def _run_steps(self, xi, groups, dist: Disturbance | None, steps: int, record: bool, r: int):
         """Plant step by plant step: ``ξ(k+1) = 𝔸_Λ ξ(k)`` plus the disturbance's effect.
@@ -528,7 +575,11 @@ class PlatoonCore:
     def _settle(self, where, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_steps) -> StepResult:
         """The divergence and truncation rules; writes the rows' new state (``where``: their index or slice)."""
         total = jx + je + comm
-        diverged = ~((norm2 <= self._bound2) & (total < math.inf))
+        # NaN fails every comparison, so a non-finite row always takes the per-row test
+        if norm2.max(initial=0.0) <= self._bound2 and total.max(initial=0.0) < math.inf:
+            diverged = np.zeros(total.shape, dtype=bool)
+        else:
+            diverged = ~((norm2 <= self._bound2) & (total < math.inf))
         if np.any(diverged):
             pen = self.diverge_penalty
             total = np.where(diverged, pen, total)

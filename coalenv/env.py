@@ -202,6 +202,7 @@ class PlatoonEnv(gym.Env):
         self._i_rho = lay.slices["rho"].start
         self._bit_lists = [row.tolist() for row in self.model.bits]
         self._valid = self.model.valid.tolist()
+        self._labels = list(self.model.labels)  # one row per topology: indexing a list is cheaper
         self._disturbed = opts.disturbed
         self._info_certificate = opts.info_certificate
         self._reward_scale = opts.reward_scale
@@ -265,13 +266,14 @@ class PlatoonEnv(gym.Env):
         cert = None
         if self.options.info_certificate:
             cert = (self.certificate_bounds(), True)
-        info = step_info(self.model.labels, top, rho, certificate=cert)
+        info = step_info(self._labels, top, rho, certificate=cert)
         return self._obs(), info
 
     def step(self, action: Any):
         if self._done:
             raise RuntimeError("step() called after the episode ended; call reset() first")
-        mask, requested = self._applied(self.topology_of(action))
+        mask = self.topology_of(action)
+        mask, requested = (mask, None) if self._valid[mask] else self._applied(mask)
         c = self.core
         cert = None
         if self._info_certificate:
@@ -287,7 +289,7 @@ class PlatoonEnv(gym.Env):
         self._done = res.diverged or res.truncated
         self.topology_history.append(mask)
         info = step_info(
-            self.model.labels, mask, res.rho, (res.J_x, res.J_e, res.comm, res.total), res.diverged, requested, cert
+            self._labels, mask, res.rho, (res.J_x, res.J_e, res.comm, res.total), res.diverged, requested, cert
         )
         return obs, -res.total / self._reward_scale, res.diverged, res.truncated, info
 

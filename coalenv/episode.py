@@ -285,7 +285,7 @@ def step_info(
 ) -> dict[str, Any]:
     """The flat info dict of one step (or of a reset, with zero costs): numbers and fixed-shape arrays.
 
-    ``labels`` are the coalition labels of every topology (`EnvModel.labels`);
+    ``labels`` are the coalition labels of every topology (`EnvModel.labels`, or a list of its rows);
     ``costs`` is ``(J_x, J_e, comm, total)`` of the step, unscaled.
     """
     info = {

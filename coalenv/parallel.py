@@ -133,6 +133,8 @@ class PlatoonParallelEnv(ParallelEnv):
             dtype=float,
         )
         self._valid = self.model.valid.tolist()
+        self._labels = list(self.model.labels)  # one row per topology: indexing a list is cheaper
+        self._n_cars = self.config.n_cars
         # half of each own link's cost over a period, per topology and car
         self._link_half = 0.5 * cfg.link_cost * cfg.period_steps * self._own_link_count
         self._reward_scale = self.options.reward_scale
@@ -209,14 +211,11 @@ class PlatoonParallelEnv(ParallelEnv):
         self._obs_low, self._obs_high = low, high
 
     # ------------------------------------------------------------- helpers
-    def _observations(self, linear: np.ndarray) -> dict[str, np.ndarray]:
-        """Every car's observation from the readout ``ξ @ maps[mask]`` of the current state."""
-        c = self.core
-        mask = int(c.topology[0])
-        o = linear.reshape(self.config.n_cars, self.obs_size)
+    def _observations(self, linear: np.ndarray, mask: int, rho: float, k: int) -> dict[str, np.ndarray]:
+        """Every car's observation from the readout ``ξ @ maps[mask]`` of the state with ``ρ`` and step ``k``."""
+        o = linear.reshape(self._n_cars, self.obs_size)
         o += self._const[mask]
-        rho = float(c.rho[0])
-        o[:, 4:7] = (rho * RHO_SCALE, math.log(rho + 1e-12) / 16.0, int(c.k[0]) / self.horizon_steps)
+        o[:, 4:7] = (rho * RHO_SCALE, math.log(rho + 1e-12) / 16.0, k / self.horizon_steps)
         return dict(zip(self.possible_agents, o))
 
     def topology_of(self, actions: dict[str, Any]) -> int:
@@ -275,8 +274,8 @@ class PlatoonParallelEnv(ParallelEnv):
         top, rho = int(c.topology[0]), float(c.rho[0])
         cert = (self._certificate_bounds(), True) if self.options.info_certificate else None
         zeros = [0.0] * self.config.n_cars
-        return self._observations(c.read(0)), self._infos(
-            step_info(self.model.labels, top, rho, certificate=cert), zeros
+        return self._observations(c.read(0), top, rho, int(c.k[0])), self._infos(
+            step_info(self._labels, top, rho, certificate=cert), zeros
         )
 
     def _infos(self, shared: dict[str, Any], own: list[float]) -> dict[str, dict[str, Any]]:
@@ -313,7 +312,7 @@ class PlatoonParallelEnv(ParallelEnv):
         if self.options.disturbed:
             dist = disturbance_for([self.np_random], self.config, self.options, c.k[:1])
         res = c.advance_one(mask, dist, car_costs=True)
-        obs = self._observations(res.outputs)
+        obs = self._observations(res.outputs, mask, res.rho, res.k)
         self.topology_history.append(mask)
         agents = self.agents
         # the divergence penalty is shared equally and charges no link cost
@@ -325,7 +324,7 @@ class PlatoonParallelEnv(ParallelEnv):
         terms = dict.fromkeys(agents, res.diverged)
         truncs = dict.fromkeys(agents, res.truncated)
         shared = step_info(
-            self.model.labels, mask, res.rho, (res.J_x, res.J_e, res.comm, res.total), res.diverged, requested, cert
+            self._labels, mask, res.rho, (res.J_x, res.J_e, res.comm, res.total), res.diverged, requested, cert
         )
         infos = self._infos(shared, own)
         if res.diverged or res.truncated:

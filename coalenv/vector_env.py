@@ -101,7 +101,9 @@ class PlatoonVectorEnv(VectorEnv):
         self.observation_space = batch_space(single.observation_space, K)
         self.action_space = batch_space(single.action_space, K)
         self.render_mode = None
-        self.core = make_core(self.gain_table, self.options, K)
+        self._readout = observation_readout(self.observation_layout)
+        # the observation's linear part rides in the core's one product per topology
+        self.core = make_core(self.gain_table, self.options, K, readout=self._readout)
         self.model = self.core.model
         self._rngs: list[np.random.Generator] = [seeding.np_random()[0] for _ in range(K)]
         self._autoreset = np.zeros(K, dtype=bool)
@@ -109,8 +111,8 @@ class PlatoonVectorEnv(VectorEnv):
         self._requested = np.zeros(K, dtype=np.int64)
         self._started = False
         self._weights = 1 << np.arange(cfg.n_links)
+        self._all_valid = bool(self.model.valid.all())
         self._sl = self.observation_layout.slices
-        self._readout = observation_readout(self.observation_layout)
 
     # ------------------------------------------------------------ helpers
     def _reset_rows(self, idx: np.ndarray, given: tuple[np.ndarray, np.ndarray] | None = None) -> None:
@@ -127,11 +129,12 @@ class PlatoonVectorEnv(VectorEnv):
         self._replaced[idx] = False
         self._requested[idx] = self.core.topology[idx]
 
-    def _observe(self, rows: np.ndarray | None = None) -> np.ndarray:
+    def _observe(self, rows: np.ndarray | None = None, linear: np.ndarray | None = None) -> np.ndarray:
+        """The observations of ``rows`` (all by default); ``linear``: their readout, when known."""
         c = self.core
         sel = slice(None) if rows is None else rows
         sl = self._sl
-        obs = c.xi[sel] @ self._readout  # x̂, u (and x): one product
+        obs = c.read(rows) if linear is None else linear  # x̂, u (and x)
         rho = c.rho[sel]
         obs[:, sl["rho"].start] = rho * RHO_SCALE
         obs[:, sl["log_rho"].start] = np.log(rho + 1e-12) / 16.0
@@ -230,8 +233,8 @@ class PlatoonVectorEnv(VectorEnv):
         any_pending = bool(np.any(pending))
         live = np.flatnonzero(~pending) if any_pending else np.arange(K)
         lm = masks[live] if any_pending else masks
-        bad = ~self.model.valid[lm]
-        any_bad = bool(np.any(bad))
+        any_bad = not self._all_valid and not self.model.valid[lm].all()
+        bad = ~self.model.valid[lm] if any_bad else False
         if any_bad and opts.uncertified_action != "keep":
             m = int(lm[np.flatnonzero(bad)[0]])
             raise ValueError(
@@ -245,11 +248,15 @@ class PlatoonVectorEnv(VectorEnv):
                 dist = disturbance_for([self._rngs[i] for i in live], self.config, opts, c.k[live])
             res = c.advance(applied, dist, live if any_pending else None)
         if not any_pending:
+            linear = res.outputs
             jx, je, comm, total = res.J_x, res.J_e, res.comm, res.total
             diverged, truncated = res.diverged, res.truncated
             self._replaced[:] = bad
             self._requested[:] = lm
         else:
+            linear = np.empty((K, self._readout.shape[1]))
+            if live.size:
+                linear[live] = res.outputs
             jx, je, comm, total = (np.zeros(K) for _ in range(4))
             diverged = np.zeros(K, dtype=bool)
             truncated = np.zeros(K, dtype=bool)
@@ -261,14 +268,17 @@ class PlatoonVectorEnv(VectorEnv):
         finished = diverged | truncated
         final = None
         if any_pending:  # NEXT_STEP: the ones that ended last step reset now
-            self._reset_rows(np.flatnonzero(pending))
+            reset = np.flatnonzero(pending)
+            self._reset_rows(reset)
+            linear[reset] = self.core.read(reset)
         if self.autoreset_mode == AutoresetMode.SAME_STEP and np.any(finished):
             done = np.flatnonzero(finished)
-            final = (done, self._observe(done), self._infos((jx, je, comm, total), diverged))
+            final = (done, self._observe(done, linear[done]), self._infos((jx, je, comm, total), diverged))
             self._reset_rows(done)
+            linear[done] = self.core.read(done)
         self._autoreset = finished if self.autoreset_mode != AutoresetMode.SAME_STEP else np.zeros(K, dtype=bool)
         rewards = -total / opts.reward_scale
-        obs = self._observe()
+        obs = self._observe(None, linear)
         infos = self._infos((jx, je, comm, total), diverged)
         if final is not None:
             done, last_obs, last_info = final
