@@ -27,7 +27,8 @@ The rules, for every row:
 
 - ``ρ ← β_Λ ρ + σ_Λ`` every plant step with the applied topology's ``(β, σ)``
   (over a full period the affine map ``ρ_T = a ρ + b`` of `EnvModel`);
-- ``k ← k + steps``, ``comm = c |Λ| steps``;
+- ``k ← k + steps``, ``comm = c |Λ| steps`` (``Λ``: the links asked for, which
+  with unreliable links may be more than the ones applied);
 - *diverged* when ``‖ξ‖₂`` after the period exceeds ``diverge_bound`` or the
   state or cost is not finite: the period then costs ``diverge_penalty``,
   carried by ``J_x`` (``J_e = comm = 0``; each car's own cost is the penalty
@@ -346,9 +347,14 @@ class PlatoonCore:
         steps: int | None = None,
         car_costs: bool = False,
         record: bool = False,
+        charged: np.ndarray | None = None,
     ) -> StepResult:
         """Advance ``rows`` (all by default) ``steps`` plant steps (a period by default),
-        row ``rows[j]`` with the certified topology ``masks[j]``."""
+        row ``rows[j]`` with the certified topology ``masks[j]``.
+
+        ``charged``: the link bitmasks whose link cost the period charges, when
+        they are not the applied ones (links that were asked for but failed
+        still cost: ``comm = c |charged| steps``)."""
         every = rows is None
         idx = _as_rows(rows, self.num_rows)
         r = idx.size
@@ -383,13 +389,21 @@ class PlatoonCore:
                 car = acc @ self._owner_onehot
             outputs = self._readout_of(xi, groups, r) if out_w else None
             rho, rho_steps = self._rho_over(self.rho[idx], masks, steps, record)
-        comm = m.link_cost_period[masks] if steps == T else m.link_cost_period[masks] * (steps / T)
+        paid = masks if charged is None else np.broadcast_to(np.asarray(charged, dtype=np.int64), (r,))
+        comm = m.link_cost_period[paid] if steps == T else m.link_cost_period[paid] * (steps / T)
         k = (self.k if every else self.k[idx]) + steps
         return self._settle(
             slice(None) if every else idx, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_steps
         )
 
-    def advance_one(self, mask: int, disturbance: Disturbance | None = None, row: int = 0, car_costs: bool = False):
+    def advance_one(
+        self,
+        mask: int,
+        disturbance: Disturbance | None = None,
+        row: int = 0,
+        car_costs: bool = False,
+        charged: int | None = None,
+    ):
         """`advance` of one row by a full period; the result's fields are scalars and 1-D arrays.
 
         The undisturbed period that does not diverge is computed here with
@@ -404,7 +418,7 @@ class PlatoonCore:
             q = self._q_car if car_costs else 3
             vals = np.dot(y[: q * n].reshape(q, n), xi0)
             jx, je, norm2 = vals[:3].tolist() if car_costs else vals.tolist()
-            comm = self._comm[mask]
+            comm = self._comm[mask if charged is None else charged]
             total = jx + je + comm
             if norm2 <= self._bound2 and total < math.inf:  # not diverged: nothing to settle
                 k = self.k.item(row) + self.period_steps
@@ -435,7 +449,13 @@ class PlatoonCore:
                         None,
                     ),
                 )
-        res = self.advance(np.array([mask]), disturbance, np.array([row]), car_costs=car_costs)
+        res = self.advance(
+            np.array([mask]),
+            disturbance,
+            np.array([row]),
+            car_costs=car_costs,
+            charged=None if charged is None else np.array([charged]),
+        )
         return StepResult(*(v if v is None else (v[0].tolist() if v.ndim == 1 else v[0]) for v in res))
 
     # ------------------------------------------------------------ internals
