@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import time
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +31,7 @@ import numpy as np
 
 from .closedloop import closed_loop_matrix, masked_plant
 from .config import DesignOptions, PlatoonConfig
-from .errors import VerificationError
+from .errors import CacheWarning, DesignError, VerificationError  # noqa: F401 (DesignError re-exported)
 from .lmi import Problem, stage_settings
 from .model import Plant, observer_matrix, plant
 from .stagecache import StageCache, digest
@@ -557,6 +558,47 @@ def analysis_key(config: PlatoonConfig, mask: int, amat: np.ndarray, options: De
 
 
 # --------------------------------------------------------------- one topology
+#: Marks a reason for a dropped topology that comes from an exception (a crashed or
+#: missing solver), not from the problem itself: a table with such a drop is not cached.
+SOLVER_ERROR = "solver error"
+
+
+def transient_reason(reason: str) -> bool:
+    """True when a topology was dropped because a solver raised, not because its problem failed."""
+    return f": {SOLVER_ERROR} " in reason
+
+
+def stage_entry_problem(config: PlatoonConfig, stage: str, arrays: dict[str, np.ndarray], meta: dict) -> str | None:
+    """What makes a cached result of ``stage`` unusable for ``config`` (None: it has what the design reads).
+
+    Checks the arrays' names, shapes and finiteness and the metadata fields
+    (``status``; ``beta`` and ``sigma`` for the observer).  Whether the
+    numbers certify anything is `verify_topology`'s question.
+    """
+    n, nx = config.n_cars, config.n_x
+    shapes = {
+        "controller": {"K": (n, nx + n), "Pz": (nx + n, nx + n)},
+        "observer": {"L": (nx, config.n_y)},
+        "analysis": {"P": (2 * nx + n, 2 * nx + n)},
+    }[stage]
+    for name, shape in shapes.items():
+        if name not in arrays:
+            return f"has no array {name}"
+        a = arrays[name]
+        if a.dtype.kind != "f" or a.shape != shape:
+            return f"has {name} of shape {a.shape} and dtype {a.dtype} but expected float {shape}"
+        if not np.all(np.isfinite(a)):
+            return f"has {name} with entries that are not finite"
+    if not isinstance(meta.get("status"), str):
+        return "has no solver status"
+    if stage == "observer":
+        for name in ("beta", "sigma"):
+            v = meta.get(name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                return f"has {name} = {v!r} but expected a finite number"
+    return None
+
+
 def design_topology(
     config: PlatoonConfig, mask: int, options: DesignOptions, cache: StageCache | None = None
 ) -> TopologyGains | str:
@@ -565,25 +607,78 @@ def design_topology(
     With a `StageCache`, each of the three problems is looked up by its key
     (`controller_key`, ...) and only solved when missing; ``sources`` of the
     result records ``"solved"`` or ``"cache"`` per problem.  Cached results
-    go through the same numpy verification as fresh ones.
+    go through the same numpy verification as fresh ones.  A cached entry
+    that lacks what the design reads (`stage_entry_problem`) is discarded
+    and solved again.  When a topology fails with any cached result, the
+    entries it read are deleted and every problem is solved afresh: if the
+    fresh design passes, the cache was bad, and a `coalenv.errors.CacheWarning`
+    names its files; if it fails too, that failure is the reason returned.
+    """
+    cache = cache or StageCache(None)
+    result, read, _ = _design_topology_once(config, mask, options, cache, read_cache=True)
+    if isinstance(result, TopologyGains) or not read:
+        return result
+    for stage, key, _, _ in read:
+        cache.remove(stage, key)
+    fresh, _, solved = _design_topology_once(config, mask, options, cache, read_cache=False)
+    if isinstance(fresh, TopologyGains):
+        # the entries a fresh solve does not reproduce are the bad ones (all read, if none differs)
+        bad = [(st, key) for st, key, arrays, meta in read if not _same_result(solved.get((st, key)), arrays, meta)]
+        files = ", ".join(str(cache.path(st, key)) for st, key in bad or [e[:2] for e in read])
+        warnings.warn(
+            f"discarding the design cache entry {files}: it gave topology {mask} gains that fail "
+            f"({result}); solved again and rewritten",
+            CacheWarning,
+            stacklevel=2,
+        )
+    return fresh
+
+
+def _same_result(fresh: tuple[dict, dict] | None, arrays: dict[str, np.ndarray], meta: dict) -> bool:
+    """Whether a cached result equals a fresh solve's ``(arrays, meta)`` of the same key."""
+    if fresh is None:
+        return False
+    f_arrays, f_meta = fresh
+    return (
+        set(f_arrays) == set(arrays)
+        and all(np.array_equal(f_arrays[k], arrays[k]) for k in arrays)
+        and all(meta.get(k) == v for k, v in f_meta.items())
+    )
+
+
+def _design_topology_once(
+    config: PlatoonConfig, mask: int, options: DesignOptions, cache: StageCache, read_cache: bool
+) -> tuple[TopologyGains | str, list[tuple[str, str, dict, dict]], dict[tuple[str, str], tuple[dict, dict]]]:
+    """`design_topology` in one pass.
+
+    Returns the result, every cached entry it read as ``(stage, key, arrays,
+    meta)`` and every problem it solved as ``{(stage, key): (arrays, meta)}``.
     """
     t0 = time.perf_counter()
-    cache = cache or StageCache(None)
     mk = topology_masks(mask, config)
     status: dict[str, str] = {}
     sources: dict[str, str] = {}
+    read: list[tuple[str, str, dict, dict]] = []
+    solved: dict[tuple[str, str], tuple[dict, dict]] = {}
 
     def stage(name: str, key: str, solve):
         """``(arrays | None, meta)`` of one problem, from the cache or ``solve() -> (status, arrays, meta)``."""
-        hit = cache.get(name, key)
+        hit = cache.get(name, key) if read_cache else None
+        if hit is not None:
+            problem = stage_entry_problem(config, name, *hit)
+            if problem is not None:
+                cache.discard(name, key, f"it {problem}")
+                hit = None
         if hit is not None:
             arrays, meta = hit
             sources[name] = "cache"
+            read.append((name, key, arrays, meta))
         else:
             st, arrays, meta = solve()
             meta = {"status": st, **meta}
             sources[name] = "solved"
             if arrays is not None:
+                solved[(name, key)] = (arrays, meta)
                 cache.put(name, key, arrays, meta)
         status[name] = meta["status"]
         return arrays, meta
@@ -606,21 +701,21 @@ def design_topology(
     try:
         arr, meta = stage("controller", controller_key(config, mask, options), solve_controller)
     except Exception as exc:  # solver missing or crashed
-        return f"controller: solver error {type(exc).__name__}: {exc}"
+        return f"controller: {SOLVER_ERROR} {type(exc).__name__}: {exc}", read, solved
     if arr is None:
-        return f"controller: solver status {meta['status']}"
+        return f"controller: solver status {meta['status']}", read, solved
     k = _project_k(config, mk, arr["K"])
     kx, ku, pz = k[:, : config.n_x], k[:, config.n_x :], arr["Pz"]
     try:
         arr, meta = stage("observer", observer_key(config, mask, options), solve_observer)
     except Exception as exc:
-        return f"observer: solver error {type(exc).__name__}: {exc}"
+        return f"observer: {SOLVER_ERROR} {type(exc).__name__}: {exc}", read, solved
     if arr is None:
-        return f"observer: solver status {meta['status']}"
+        return f"observer: solver status {meta['status']}", read, solved
     gain_l = np.where(mk["L"], arr["L"], 0.0)
     beta, sigma = float(meta["beta"]), float(meta["sigma"])
     if sigma < -SIGMA_CLIP_TOL:
-        return f"observer: σ = {sigma:.3g} < 0 beyond round-off"
+        return f"observer: σ = {sigma:.3g} < 0 beyond round-off", read, solved
     sigma = max(sigma, 0.0)  # σ ≈ -1e-10 when E = 0 (SPEC §4); raising σ only relaxes the LMI
     p = plant(config)
     a_lam, b_lam = masked_plant(p, mk["A"], mk["B"])
@@ -633,9 +728,9 @@ def design_topology(
     try:
         arr, meta = stage("analysis", key, solve_analysis)
     except Exception as exc:
-        return f"analysis: solver error {type(exc).__name__}: {exc}"
+        return f"analysis: {SOLVER_ERROR} {type(exc).__name__}: {exc}", read, solved
     if arr is None:
-        return f"analysis: solver status {meta['status']}"
+        return f"analysis: solver status {meta['status']}", read, solved
     pmat = arr["P"]
     structured = options.analysis != "lyapunov"
     pmat = 0.5 * (pmat + pmat.T)
@@ -645,10 +740,11 @@ def design_topology(
     try:
         margins = verify_topology(config, g, structured_p=structured)
     except VerificationError as exc:
-        return f"verification: {exc}"
-    return TopologyGains(
+        return f"verification: {exc}", read, solved
+    gains = TopologyGains(
         mask, kx, ku, gain_l, pmat, pz, beta, sigma, status, margins, time.perf_counter() - t0, sources
     )
+    return gains, read, solved
 
 
 def _project_k(config: PlatoonConfig, mk: dict[str, np.ndarray], k: np.ndarray) -> np.ndarray:
@@ -660,6 +756,14 @@ def _worker(args: tuple[dict, dict, int, str | None]):
     cfg, opt, mask, cache_root = args
     cache = StageCache(cache_root)
     return mask, design_topology(PlatoonConfig.from_dict(cfg), mask, DesignOptions.from_dict(opt), cache)
+
+
+def _recording_worker(args: tuple[dict, dict, int, str | None]):
+    """`_worker` in a spawned process: its warnings (a healed cache entry, ...) go back to the parent."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mask, res = _worker(args)
+    return mask, res, [(w.category, str(w.message)) for w in caught]
 
 
 def partition_groups(config: PlatoonConfig, topologies: Iterable[int]) -> dict[int, list[int]]:
@@ -715,8 +819,6 @@ def design_all(
         try:
             results = _run_parallel(jobs, min(options.processes, len(jobs)), bar)
         except BrokenProcessPool:
-            import warnings
-
             warnings.warn(
                 "parallel design failed to start its worker processes (a script that designs "
                 "at import time needs the `if __name__ == '__main__':` guard); designing in "
@@ -770,9 +872,12 @@ def _run_parallel(jobs, processes: int, bar):
         ctx = mp.get_context("spawn")
         out = []
         with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as ex:
-            futs = [ex.submit(_worker, j) for j in jobs]  # already ordered: largest first
+            futs = [ex.submit(_recording_worker, j) for j in jobs]  # already ordered: largest first
             for f in as_completed(futs):
-                out.append(f.result())
+                mask, res, caught = f.result()
+                for category, message in caught:  # shown here, where the caller can see or filter them
+                    warnings.warn(message, category, stacklevel=4)
+                out.append((mask, res))
                 bar.update(1)
         return out
     finally:

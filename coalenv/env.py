@@ -31,7 +31,7 @@ from .episode import (  # noqa: F401  (re-exported: the env's options and episod
     sample_initial_state,
     step_info,
 )
-from .gains import GainTable, design_gains, fingerprint
+from .gains import GainTable, check_table_matches, design_gains
 from .observation import RHO_SCALE, U_SCALE, X_SCALE, ObservationLayout
 
 
@@ -150,6 +150,13 @@ class PlatoonEnv(gym.Env):
     Without them the period is one closed-form jump (``𝔸^T`` and Gramians);
     with them, or ``integrator="steps"``, it is simulated step by step.
 
+    ## Gain Table
+
+    ``gain_table`` gives the certified gains (default ``design_gains(config)``).
+    Its config must equal the env's in every field, else a `GainTableError`
+    names the fields (`coalenv.gains.check_table_matches`); without
+    ``config`` the table's config is used.
+
     ## Version History
 
     * v0: initial version (coalenv 0.1). Infos are flat (numbers and fixed-shape
@@ -167,7 +174,9 @@ class PlatoonEnv(gym.Env):
         render_mode: str | None = None,
         **kwargs: Any,
     ) -> None:
-        self.config = config or PlatoonConfig.paper()
+        if config is None:  # a given table says which platoon it is for
+            config = gain_table.config if isinstance(gain_table, GainTable) else PlatoonConfig.paper()
+        self.config = config
         if not isinstance(self.config, PlatoonConfig):
             raise TypeError(f"config: expected a PlatoonConfig but found {type(self.config).__name__}")
         self.options = opts = make_options(options, kwargs)
@@ -176,9 +185,9 @@ class PlatoonEnv(gym.Env):
         resolve_method(opts.worst_case, self.config.n_x)  # box beyond N = 6: an error that says why
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: expected one of {self.metadata['render_modes']} but found {render_mode!r}")
+        if gain_table is not None:  # the core runs on the table's config: it must be this env's
+            check_table_matches(gain_table, self.config)
         table = gain_table if gain_table is not None else design_gains(self.config)
-        if gain_table is not None and gain_table.fingerprint != fingerprint(self.config, table.options):
-            raise ValueError("gain_table: made for another config (fingerprints differ)")
         self.render_mode = render_mode
         self.gain_table = table
         cfg = self.config

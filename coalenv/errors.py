@@ -56,7 +56,17 @@ class CheckpointError(CoalenvError, RuntimeError):
     """No checkpoint can be resumed from, or a resume would not be exact."""
 
 
+class CacheWarning(UserWarning):
+    """A design-cache entry or a cached gain table was unusable; it was discarded and rebuilt.
+
+    The message names the file. The result is still correct (the entry is
+    solved again), so this is a warning, not an error; see docs/choices.md
+    ("The design cache heals itself").
+    """
+
+
 __all__ = [
+    "CacheWarning",
     "CheckpointError",
     "CoalenvError",
     "ConfigError",

@@ -3,12 +3,21 @@
 ``design_gains(config)`` returns the table for ``config``: the table shipped
 inside the package when ``config`` is the paper's setup, else a cached
 design, else a fresh design (which is then cached).  Every table carries a
-fingerprint of the config fields and design options that shape it; loading
-checks the fingerprint and re-verifies every topology in numpy.
+fingerprint of the config fields and design options that shape it, and a
+sha256 checksum of its arrays and metadata; loading checks both and
+re-verifies every topology in numpy.  A cached table that fails any of it
+is rebuilt with a `coalenv.errors.CacheWarning`.
+
+The fingerprint covers the design only, so one table serves configs that
+differ in ``link_cost``, ``kappa_steps`` or ``period_steps``; an env given a
+table checks that the table's config equals its own in every field
+(`check_table_matches`), and `GainTable.with_config` re-targets a table
+explicitly (docs/choices.md, "A gain table and the env's config").
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -22,8 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from .config import DESIGN_FIELDS, DESIGN_VERSION, DesignOptions, PlatoonConfig
-from .design import TopologyGains, design_all, verify_topology
-from .errors import DesignError, GainTableError, VerificationError
+from .design import TopologyGains, design_all, transient_reason, verify_topology
+from .errors import CacheWarning, ConfigTypeError, DesignError, GainTableError, VerificationError
+from .stagecache import checksum, write_npz
 from .topology import n_links_on, n_topologies, paper_name
 
 FORMAT_VERSION = 1
@@ -32,7 +42,11 @@ _ARRAYS = ("Kx", "Ku", "L", "P", "Pz")
 
 
 def fingerprint(config: PlatoonConfig, options: DesignOptions) -> str:
-    """A hash of everything that changes a designed gain table."""
+    """A hash of everything that changes a designed gain table.
+
+    Not ``link_cost``, ``kappa_steps``, ``period_steps`` or the Δd, Δv bounds
+    of ``omega_bound_state``: the design does not read them.
+    """
     from .lmi import DEFAULT_SETTINGS, FALLBACK_SETTINGS, STAGE_SETTINGS
 
     cfg = config.to_dict()
@@ -89,6 +103,22 @@ class GainTable:
     def masks(self) -> list[int]:
         return list(self.gains)
 
+    def with_config(self, config: PlatoonConfig) -> GainTable:
+        """This table for ``config``, which may differ from ``self.config`` only where the design does not read.
+
+        Those fields are ``link_cost``, ``kappa_steps``, ``period_steps`` and
+        the Δd, Δv bounds of ``omega_bound_state``: the gains are the same, the
+        env charges and switches as ``config`` says.  Any other difference is
+        a `GainTableError` naming the fields.
+        """
+        if not isinstance(config, PlatoonConfig):
+            raise ConfigTypeError(f"config: expected a PlatoonConfig but found {type(config).__name__}")
+        if fingerprint(config, self.options) != self.fingerprint:
+            diff = config_differences(self.config, config, design_only=True, ours="the table", theirs="config")
+            why = diff or "its fingerprint differs"
+            raise GainTableError(f"with_config: the table was made for another config: {why}")
+        return dataclasses.replace(self, config=config, gains=dict(self.gains), dropped=dict(self.dropped))
+
     # ------------------------------------------------------------------ I/O
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -115,11 +145,10 @@ class GainTable:
             "dropped": {str(k): v for k, v in self.dropped.items()},
             "design_time": self.design_time,
         }
+        meta = json.loads(json.dumps(meta))
+        meta["checksum"] = checksum(arrays, meta)
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
+        write_npz(path, arrays)
         return path
 
     @classmethod
@@ -129,41 +158,59 @@ class GainTable:
         config: PlatoonConfig | None = None,
         options: DesignOptions | None = None,
         verify: bool = True,
+        *,
+        require_checksum: bool = False,
     ) -> GainTable:
-        """Load a table; with ``config`` (and ``options``) check it was made for them."""
+        """Load a table; with ``config`` (and ``options``) check it was made for them.
+
+        The file's checksum is checked when it has one (files written before
+        checksums existed have none; ``require_checksum=True`` refuses them).
+        With ``config`` the returned table is ``table.with_config(config)``:
+        the file's design fields must match, the rest comes from ``config``.
+        Every problem is a one-line `GainTableError` that names the file.
+        """
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(bytes(z["meta"]).decode())
+                _check_meta(path, meta)
                 if meta.get("format_version") != FORMAT_VERSION:
                     raise GainTableError(
                         f"{path}: expected format version {FORMAT_VERSION} but found {meta.get('format_version')}"
                     )
-                file_cfg = PlatoonConfig.from_dict(meta["config"])
-                file_opt = DesignOptions.from_dict(meta["options"])
-                gains = {}
-                n_top = 1 << file_cfg.n_links
-                for key, tm in meta["topologies"].items():
-                    mask = int(key)
-                    if not 0 <= mask < n_top:
-                        raise GainTableError(f"{path}: topology {mask} is outside [0, {n_top})")
-                    arr = {n: np.array(z[f"t{mask}_{n}"], dtype=float) for n in _ARRAYS}
-                    gains[mask] = TopologyGains(
-                        mask=mask,
-                        beta=float(tm["beta"]),
-                        sigma=float(tm["sigma"]),
-                        status=dict(tm["status"]),
-                        margins={k: float(v) for k, v in tm["margins"].items()},
-                        time=float(tm["time"]),
-                        sources={k: str(v) for k, v in tm.get("sources", {}).items()},
-                        **arr,
-                    )
-                dropped = {int(k): str(v) for k, v in meta["dropped"].items()}
+                arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
+            if "checksum" in meta:
+                if meta["checksum"] != checksum(arrays, meta):
+                    raise GainTableError(f"{path}: fails its checksum (the file was changed after it was written)")
+            elif require_checksum:
+                raise GainTableError(f"{path}: has no checksum (written by an older coalenv)")
+            file_cfg = PlatoonConfig.from_dict(meta["config"])
+            file_opt = DesignOptions.from_dict(meta["options"])
+            gains = {}
+            n_top = 1 << file_cfg.n_links
+            for key, tm in meta["topologies"].items():
+                mask = int(key)
+                if not 0 <= mask < n_top:
+                    raise GainTableError(f"{path}: topology {mask} is outside [0, {n_top})")
+                if not isinstance(tm, dict):
+                    raise GainTableError(f"{path}: topology {mask}: expected a mapping but found {tm!r}")
+                arr = {n: np.array(arrays[f"t{mask}_{n}"], dtype=float) for n in _ARRAYS}
+                gains[mask] = TopologyGains(
+                    mask=mask,
+                    beta=float(tm["beta"]),
+                    sigma=float(tm["sigma"]),
+                    status=dict(tm["status"]),
+                    margins={k: float(v) for k, v in tm["margins"].items()},
+                    time=float(tm["time"]),
+                    sources={k: str(v) for k, v in tm.get("sources", {}).items()},
+                    **arr,
+                )
+            dropped = {int(k): str(v) for k, v in meta["dropped"].items()}
         except GainTableError:
             raise
         except FileNotFoundError:
             raise GainTableError(f"{path}: no such gain-table file") from None
-        except (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as exc:
+        except (OSError, EOFError, KeyError, ValueError, TypeError, AttributeError, zipfile.BadZipFile) as exc:
             why = str(exc)
             if "pickle" in why:  # numpy's advice to unpickle does not apply: never done here
                 why = "not a numpy .npz archive"
@@ -172,13 +219,26 @@ class GainTable:
         if meta.get("fingerprint") != table.fingerprint:
             raise GainTableError(f"{path}: stored fingerprint does not match its own contents")
         if config is not None:
-            want = fingerprint(config, options if options is not None else file_opt)
-            if want != table.fingerprint:
-                raise GainTableError(
-                    f"{path}: made for another config or design options "
-                    f"(expected fingerprint {want} but found {table.fingerprint})"
+            opts = options if options is not None else file_opt
+            if fingerprint(config, opts) != table.fingerprint:
+                diff = config_differences(
+                    file_cfg, config, design_only=True, ours="the file", theirs="the config asked for"
                 )
-            table.config = config
+                if options is not None and options.solver_dict() != file_opt.solver_dict():
+                    a, b = file_opt.solver_dict(), options.solver_dict()
+                    diff = "; ".join(
+                        ([diff] if diff else [])
+                        + [
+                            f"{k} is {a[k]!r} in the file but {b[k]!r} in the options asked for"
+                            for k in a
+                            if a[k] != b[k]
+                        ]
+                    )
+                raise GainTableError(
+                    f"{path}: made for another config or design options: "
+                    f"{diff or 'another design version or solver settings'}"
+                )
+            table = table.with_config(config)
         if verify:
             for mask, g in table.gains.items():
                 try:
@@ -224,6 +284,63 @@ def _source_tag(g: TopologyGains) -> str:
     if vals[0].startswith("shared:"):
         return "=" + vals[0].split(":", 1)[1]
     return "".join(v[0] for v in vals)
+
+
+def _check_meta(path: Path, meta: object) -> None:
+    """The parts of a table's metadata that must be mappings are mappings (else a `GainTableError`)."""
+    if not isinstance(meta, dict):
+        raise GainTableError(f"{path}: corrupt gain table (its metadata is a {type(meta).__name__}, not a mapping)")
+    for name in ("config", "options", "topologies", "dropped"):
+        if not isinstance(meta.get(name), dict):
+            raise GainTableError(f"{path}: corrupt gain table (meta[{name!r}] is missing or not a mapping)")
+
+
+def config_differences(
+    a: PlatoonConfig, b: PlatoonConfig, *, design_only: bool = False, ours: str = "a", theirs: str = "b"
+) -> str:
+    """The fields in which two configs differ, as ``"name is A in <ours> but B in <theirs>; ..."`` ("" if none).
+
+    ``design_only`` lists only the fields the design reads (`DESIGN_FIELDS`
+    and the acceleration bound of ``omega_bound_state``).
+    """
+    da, db = a.to_dict(), b.to_dict()
+    names = [f.name for f in dataclasses.fields(PlatoonConfig)]
+    out = []
+    for name in names:
+        va, vb = da[name], db[name]
+        if design_only and name not in DESIGN_FIELDS:
+            if name != "omega_bound_state":
+                continue
+            va, vb = va[2], vb[2]
+            name = "omega_bound_state[2]"
+        if va != vb:
+            out.append(f"{name} is {va!r} in {ours} but {vb!r} in {theirs}")
+    return "; ".join(out)
+
+
+def check_table_matches(table: GainTable, config: PlatoonConfig, what: str = "gain_table") -> None:
+    """Refuse a table whose config differs from ``config`` in any field, naming each one.
+
+    Every env that is given a table calls this at construction: the
+    simulation reads ``link_cost``, ``kappa_steps``, ``period_steps``, the
+    weights, ``ts`` and the plant from the table's config, and the env reads
+    them from its own, so the two must be the same config.  A table designed
+    for a config that differs only in ``link_cost``, ``kappa_steps`` or
+    ``period_steps`` is re-targeted by ``table.with_config(config)``.
+    Raises `GainTableError` (a `ValueError`), or `ConfigTypeError` when
+    ``table`` is not a `GainTable`.
+    """
+    if not isinstance(table, GainTable):
+        raise ConfigTypeError(f"{what}: expected a GainTable but found {type(table).__name__}")
+    if table.config == config:
+        return
+    diff = config_differences(table.config, config, ours="the table", theirs="the env's config")
+    hint = (
+        "table.with_config(config) re-targets it (the gains are the same)"
+        if fingerprint(config, table.options) == table.fingerprint
+        else "design_gains(config) designs the right one"
+    )
+    raise GainTableError(f"{what}: made for another config: {diff}; {hint}")
 
 
 # ------------------------------------------------------------------- cache
@@ -291,16 +408,29 @@ def design_gains(
         path = cache_path(config, options)
         if path.exists():
             try:
-                table = GainTable.load(path, config, options)
+                table = GainTable.load(path, config, options, require_checksum=True)
                 table.source = "cache"
                 return table
             except GainTableError as exc:
-                warnings.warn(f"rebuilding the cached gain table: {exc}", stacklevel=2)
+                warnings.warn(f"rebuilding the cached gain table: {exc}", CacheWarning, stacklevel=2)
+                try:
+                    path.unlink(missing_ok=True)
+                except OSError:
+                    pass
         table = design_table(config, options, progress=progress, stage_cache=stage_cache_dir())
+        transient = {m: why for m, why in table.dropped.items() if transient_reason(why)}
+        if transient:  # the next call designs those topologies again instead of reading a degraded table
+            m, why = next(iter(transient.items()))
+            warnings.warn(
+                f"not caching the gain table {path}: topology {m} was dropped because the solver raised ({why})",
+                CacheWarning,
+                stacklevel=2,
+            )
+            return table
         try:
             table.save(path)
         except OSError as exc:  # a read-only cache is not fatal
-            warnings.warn(f"could not write the gain cache {path}: {exc}", stacklevel=2)
+            warnings.warn(f"could not write the gain cache {path}: {exc}", CacheWarning, stacklevel=2)
         return table
     return design_table(config, options, progress=progress)
 
@@ -310,6 +440,8 @@ __all__ = [
     "GainTableError",
     "cache_dir",
     "cache_path",
+    "check_table_matches",
+    "config_differences",
     "design_gains",
     "design_table",
     "stage_cache_dir",

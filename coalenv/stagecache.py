@@ -9,6 +9,12 @@ the observer and analysis; a new link graph only the coalition partitions
 not seen before), and an interrupted design keeps what it finished.
 Entries are small ``.npz`` files written atomically, so parallel workers can
 share one directory.
+
+Every entry carries a sha256 `checksum` of its arrays and metadata.  An
+entry that does not parse, was made for another key, or fails its checksum
+is discarded with a `coalenv.errors.CacheWarning` naming the file, and the
+caller solves the problem again (docs/choices.md, "The design cache heals
+itself").
 """
 
 from __future__ import annotations
@@ -18,9 +24,12 @@ import json
 import os
 import warnings
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+
+from .errors import CacheWarning
 
 STAGES = ("controller", "observer", "analysis")
 
@@ -39,6 +48,34 @@ def digest(*parts: object) -> str:
     return h.hexdigest()[:32]
 
 
+def checksum(arrays: Mapping[str, np.ndarray], meta: Mapping[str, object]) -> str:
+    """sha256 of named arrays (name, dtype, shape, bytes) and of ``meta`` without its ``"checksum"``.
+
+    ``meta`` must be JSON-able; it is hashed as canonical JSON, so a
+    mapping and its JSON round trip give the same checksum.
+    """
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    rest = {k: v for k, v in meta.items() if k != "checksum"}
+    h.update(json.dumps(rest, sort_keys=True, separators=(",", ":")).encode())
+    return h.hexdigest()
+
+
+def write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """``np.savez`` to a temporary name in the same folder, then renamed onto ``path``."""
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 class StageCache:
     """Directory of per-problem design results (``None`` = caching off)."""
 
@@ -50,7 +87,7 @@ class StageCache:
         return self.root / f"{stage}-{key}.npz"
 
     def get(self, stage: str, key: str) -> tuple[dict[str, np.ndarray], dict] | None:
-        """``(arrays, meta)`` of a stored result, or None (missing or unreadable)."""
+        """``(arrays, meta)`` of a stored result, or None (missing, or discarded as unusable)."""
         if self.root is None:
             return None
         path = self.path(stage, key)
@@ -61,23 +98,50 @@ class StageCache:
                 meta = json.loads(bytes(z["meta"]).decode())
                 arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
         except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as exc:
-            warnings.warn(f"ignoring an unreadable design cache entry {path}: {exc}", stacklevel=2)
+            why = "not a numpy .npz archive" if "pickle" in str(exc) else f"{type(exc).__name__}: {exc}"
+            self.discard(stage, key, f"it does not parse: {why}", what="an unreadable")
+            return None
+        if not isinstance(meta, dict):
+            self.discard(stage, key, "its metadata is not a mapping", what="an unreadable")
             return None
         if meta.get("stage") != stage or meta.get("key") != key:
-            warnings.warn(f"ignoring a design cache entry made for something else: {path}", stacklevel=2)
+            self.discard(stage, key, "it was made for another problem")
+            return None
+        if "checksum" not in meta:
+            self.discard(stage, key, "it has no checksum")
+            return None
+        if meta["checksum"] != checksum(arrays, meta):
+            self.discard(stage, key, "it fails its checksum")
             return None
         return arrays, meta
+
+    def discard(self, stage: str, key: str, why: str, what: str = "an unusable") -> None:
+        """Delete an unusable entry, with a `CacheWarning` that names its file and says why."""
+        path = self.path(stage, key)
+        warnings.warn(
+            f"discarding {what} design cache entry {path} ({why}); it is solved again and rewritten",
+            CacheWarning,
+            stacklevel=3,
+        )
+        self.remove(stage, key)
+
+    def remove(self, stage: str, key: str) -> None:
+        """Delete an entry if it is there (a cache that cannot be changed is left as it is)."""
+        if self.root is None:
+            return
+        try:
+            self.path(stage, key).unlink(missing_ok=True)
+        except OSError:
+            pass
 
     def put(self, stage: str, key: str, arrays: dict[str, np.ndarray], meta: dict) -> None:
         if self.root is None:
             return
         try:
             self.root.mkdir(parents=True, exist_ok=True)
-            path = self.path(stage, key)
-            tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-            payload = {**meta, "stage": stage, "key": key}
-            with open(tmp, "wb") as fh:
-                np.savez(fh, meta=np.frombuffer(json.dumps(payload).encode(), dtype=np.uint8), **arrays)
-            os.replace(tmp, path)
+            payload = json.loads(json.dumps({**meta, "stage": stage, "key": key}))
+            payload["checksum"] = checksum(arrays, payload)
+            meta_bytes = np.frombuffer(json.dumps(payload).encode(), dtype=np.uint8)
+            write_npz(self.path(stage, key), {"meta": meta_bytes, **arrays})
         except OSError as exc:  # a read-only cache is not fatal
-            warnings.warn(f"could not write the design cache entry for {stage}: {exc}", stacklevel=2)
+            warnings.warn(f"could not write the design cache entry for {stage}: {exc}", CacheWarning, stacklevel=2)
