@@ -32,9 +32,11 @@ guarantee (``x ∈ E(𝐏, x̂, ρ)``).
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 
+from .errors import ConfigError, ConfigTypeError
 from .gains import GainTable
 from .model import observer_matrix
 from .topology import n_links_on
@@ -213,6 +215,53 @@ class SwitchingRule:
         if cur.size and r[cur[0]] <= r[best]:
             return int(current)
         return int(self.masks[best])
+
+
+def check_budget(value: object, name: str = "shield_budget") -> float:
+    """``value`` as a certificate budget ``B``: a number ``>= 0``; ``inf`` (no certificate) is allowed.
+
+    Raises `ConfigTypeError` for a bool or a non-number and `ConfigError`
+    for a negative value or NaN; the message names ``name``.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigTypeError(f"{name}: expected a number >= 0 (or inf) but found {value!r}")
+    b = float(value)
+    if not b >= 0.0:  # also NaN
+        raise ConfigError(f"{name}: expected a number >= 0 (or inf) but found {value!r}")
+    return b
+
+
+def budget_allows(r_now: float, r_new: float, spent: float, budget: float, r0: float) -> tuple[bool, float]:
+    """The budgeted switching condition: ``(allowed, new_spent)`` for one decision.
+
+    The paper's condition admits a topology only when its index does not
+    exceed the current one's, ``r_new <= r_now``. The budgeted condition also
+    admits an increase ``r_new - r_now > 0`` as long as the increases admitted
+    so far (``spent``) plus this one stay within ``budget * r0``, where ``r0``
+    is the current topology's index at the episode's start (``r(0)``):
+
+    - ``r_new <= r_now``: allowed, ``spent`` unchanged (this branch alone is
+      the paper's rule, so ``budget = 0`` is that rule exactly);
+    - ``spent + (r_new - r_now) <= budget * r0`` with ``r_new`` finite:
+      allowed, ``new_spent = spent + (r_new - r_now)``;
+    - otherwise refused, ``spent`` unchanged.
+
+    ``budget = inf`` admits every finite ``r_new``: no certificate constraint
+    (``new_spent`` still adds up the increases). A NaN or infinite ``r_new`` (a
+    dropped topology) is never admitted by the budget. Once ``spent`` reaches
+    ``budget * r0`` only the paper's rule admits. What this guarantees is
+    derived in ``docs/certificate_budget.md``.
+    """
+    if r_new <= r_now:
+        return True, spent
+    if not math.isfinite(r_new):
+        return False, spent
+    if budget == math.inf:
+        return True, spent + (r_new - r_now)
+    new_spent = spent + (r_new - r_now)
+    if new_spent <= budget * r0:
+        return True, new_spent
+    return False, spent
 
 
 def worst_case_ellipsoid_reference(
