@@ -7,16 +7,20 @@ coalitions, ``M_Λ``), `design` and `gains` (certified LMI gains), `closedloop`
 """
 
 from .config import DesignOptions, PlatoonConfig
-from .design import DesignError, TopologyGains, VerificationError
-from .gains import GainTable, GainTableError, design_gains
+from .design import TopologyGains
+from .errors import CoalenvError, ConfigError, DesignError, GainTableError, UnknownKeyError, VerificationError
+from .gains import GainTable, design_gains
 
 __all__ = [
+    "CoalenvError",
+    "ConfigError",
     "DesignError",
     "DesignOptions",
     "GainTable",
     "GainTableError",
     "PlatoonConfig",
     "TopologyGains",
+    "UnknownKeyError",
     "VerificationError",
     "design_gains",
     "parallel_env",
