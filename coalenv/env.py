@@ -25,6 +25,7 @@ from .episode import (  # noqa: F401  (re-exported: the env's options and episod
     horizon_steps_of,
     initial_from_uniforms,
     leader_profile,
+    link_channel,
     make_core,
     make_options,
     observation_box,
@@ -212,6 +213,7 @@ class PlatoonEnv(gym.Env):
         self._bit_lists = [row.tolist() for row in self.model.bits]
         self._valid = self.model.valid.tolist()
         self._labels = list(self.model.labels)  # one row per topology: indexing a list is cheaper
+        self._links, self._within = link_channel(opts, self.model.valid, cfg.n_links)
         self._disturbed = opts.disturbed
         self._info_certificate = opts.info_certificate
         self._reward_scale = opts.reward_scale
@@ -268,6 +270,8 @@ class PlatoonEnv(gym.Env):
         given = check_reset_options(options, cfg)
         x0, xhat0 = given if given is not None else sample_initial_state(self.np_random, cfg, self.options)
         self.core.reset(0, x0, xhat0)
+        if self._links is not None:
+            self._links.reset(self.np_random)
         self._done = False
         self.topology_history = []
         c = self.core
@@ -293,12 +297,18 @@ class PlatoonEnv(gym.Env):
             from .episode import disturbance_for
 
             dist = disturbance_for([self.np_random], self.config, self.options, c.k[:1])
-        res = c.advance_one(mask, dist)
+        charged = None
+        failed = 0
+        if self._links is not None:  # the certified topology within the requested links that are up
+            applied = self._within[mask & self._links.draw(self.np_random)]
+            if applied != mask:
+                charged, failed, mask = mask, mask & ~applied, applied
+        res = c.advance_one(mask, dist, charged=charged)
         obs = self._finish_obs(res.outputs, res.rho, res.k, mask)
         self._done = res.diverged or res.truncated
         self.topology_history.append(mask)
         info = step_info(
-            self._labels, mask, res.rho, (res.J_x, res.J_e, res.comm, res.total), res.diverged, requested, cert
+            self._labels, mask, res.rho, (res.J_x, res.J_e, res.comm, res.total), res.diverged, requested, cert, failed
         )
         return obs, -res.total / self._reward_scale, res.diverged, res.truncated, info
 

@@ -19,6 +19,7 @@ from gymnasium import spaces
 from .config import PAPER_ACCEL_ERROR, PAPER_X0, ConfigError, PlatoonConfig, check_keys
 from .core import Disturbance, PlatoonCore
 from .gains import GainTable
+from .links import LinkChannel, certified_within, check_link_model
 from .observation import RHO_SCALE, U_SCALE, X_SCALE, ObservationLayout
 
 LEADER_PROFILES = ("none", "brake", "sine", "random")
@@ -74,6 +75,13 @@ class EnvOptions:
     worst_case: str = "auto"
     """How ``r_Λ`` (info, the shield) takes the worst case: ``"box"`` (the paper's, N <= 6),
     ``"ellipsoid"`` (exact and tighter) or ``"auto"`` (box up to N = 6)."""
+    link_loss: float = 0.0
+    """Probability that a requested link is down in a period (`coalenv.links`): the topology
+    applied is the certified one within the links that are up; the link cost is charged for
+    the links requested. 0: reliable links."""
+    link_burst: float = 1.0
+    """Mean outage length of a link [periods]: 1 = independent failures every period; > 1 = a
+    Gilbert–Elliott chain per link with the same long-run loss rate ``link_loss``."""
 
     def __post_init__(self) -> None:
         def choice(name: str, valid: tuple[str, ...]) -> None:
@@ -97,6 +105,12 @@ class EnvOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name}: expected a finite value >= 0 but found {v!r}")
+
+        for name in ("link_loss", "link_burst"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ConfigError(f"{name}: expected a number but found {v!r}")
+        check_link_model(float(self.link_loss), float(self.link_burst))
 
     @property
     def disturbed(self) -> bool:
@@ -248,6 +262,20 @@ def make_core(table: GainTable, opts: EnvOptions, num_rows: int = 1, readout: np
     )
 
 
+def link_channel(opts: EnvOptions, valid: np.ndarray, n_links: int) -> tuple[LinkChannel | None, list[int]]:
+    """An env's `LinkChannel` (None for reliable links) and, per link bitmask, the certified
+    topology applied when only those links are up (`coalenv.links.certified_within`)."""
+    if opts.link_loss <= 0:
+        return None, []
+    within = certified_within(valid)
+    if within[0] < 0:
+        raise ConfigError(
+            f"link_loss: links can fail ({opts.link_loss:g}) but the design dropped the topology without links, "
+            "which a platoon whose links are all down must apply"
+        )
+    return LinkChannel(opts.link_loss, opts.link_burst, n_links), within.tolist()
+
+
 def disturbance_for(rngs: list[np.random.Generator], config: PlatoonConfig, opts: EnvOptions, ks) -> Disturbance:
     """One period's `Disturbance` for several platoons, each drawn from its own generator."""
     draws = [draw_disturbance(rng, config, opts, int(k)) for rng, k in zip(rngs, ks)]
@@ -269,6 +297,7 @@ INFO_KEYS = (
     "diverged",
     "action_replaced",
     "requested_topology",
+    "links_failed",
 )
 #: Added with ``info_certificate=True``.
 CERTIFICATE_INFO_KEYS = ("r", "keeps_certificate")
@@ -282,11 +311,14 @@ def step_info(
     diverged: bool = False,
     requested: int | None = None,
     certificate: tuple[np.ndarray, bool] | None = None,
+    links_failed: int = 0,
 ) -> dict[str, Any]:
     """The flat info dict of one step (or of a reset, with zero costs): numbers and fixed-shape arrays.
 
     ``labels`` are the coalition labels of every topology (`EnvModel.labels`, or a list of its rows);
-    ``costs`` is ``(J_x, J_e, comm, total)`` of the step, unscaled.
+    ``costs`` is ``(J_x, J_e, comm, total)`` of the step, unscaled; ``requested`` the
+    topology asked for when the uncertified-action rule replaced it; ``links_failed`` the
+    links asked for but not applied (down, or dropped to keep the topology certified).
     """
     info = {
         "cost_J_x": costs[0],
@@ -298,7 +330,8 @@ def step_info(
         "rho": rho,
         "diverged": diverged,
         "action_replaced": requested is not None,
-        "requested_topology": topology if requested is None else requested,
+        "requested_topology": (topology | links_failed) if requested is None else requested,
+        "links_failed": links_failed,
     }
     if certificate is not None:
         info["r"], info["keeps_certificate"] = certificate

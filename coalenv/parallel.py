@@ -23,6 +23,7 @@ from .episode import (
     certificate_bounds,
     check_reset_options,
     disturbance_for,
+    link_channel,
     make_core,
     sample_initial_state,
     step_info,
@@ -134,6 +135,7 @@ class PlatoonParallelEnv(ParallelEnv):
         )
         self._valid = self.model.valid.tolist()
         self._labels = list(self.model.labels)  # one row per topology: indexing a list is cheaper
+        self._links, self._within = link_channel(self.options, self.model.valid, self.config.n_links)
         self._n_cars = self.config.n_cars
         # half of each own link's cost over a period, per topology and car
         self._link_half = 0.5 * cfg.link_cost * cfg.period_steps * self._own_link_count
@@ -269,6 +271,8 @@ class PlatoonParallelEnv(ParallelEnv):
         x0, xhat0 = given if given is not None else sample_initial_state(self.np_random, self.config, self.options)
         c = self.core
         c.reset(0, x0, xhat0)
+        if self._links is not None:
+            self._links.reset(self.np_random)
         self.agents = list(self.possible_agents)
         self.topology_history = []
         top, rho = int(c.topology[0]), float(c.rho[0])
@@ -311,12 +315,15 @@ class PlatoonParallelEnv(ParallelEnv):
         dist = None
         if self.options.disturbed:
             dist = disturbance_for([self.np_random], self.config, self.options, c.k[:1])
-        res = c.advance_one(mask, dist, car_costs=True)
+        charged = mask
+        if self._links is not None:  # the certified topology within the requested links that are up
+            mask = self._within[mask & self._links.draw(self.np_random)]
+        res = c.advance_one(mask, dist, car_costs=True, charged=None if charged == mask else charged)
         obs = self._observations(res.outputs, mask, res.rho, res.k)
         self.topology_history.append(mask)
         agents = self.agents
         # the divergence penalty is shared equally and charges no link cost
-        own = (res.car_costs if res.diverged else res.car_costs + self._link_half[mask]).tolist()
+        own = (res.car_costs if res.diverged else res.car_costs + self._link_half[charged]).tolist()
         if self.reward_mode == "team":
             rewards = dict.fromkeys(agents, -res.total / self._reward_scale)
         else:
@@ -324,7 +331,14 @@ class PlatoonParallelEnv(ParallelEnv):
         terms = dict.fromkeys(agents, res.diverged)
         truncs = dict.fromkeys(agents, res.truncated)
         shared = step_info(
-            self._labels, mask, res.rho, (res.J_x, res.J_e, res.comm, res.total), res.diverged, requested, cert
+            self._labels,
+            mask,
+            res.rho,
+            (res.J_x, res.J_e, res.comm, res.total),
+            res.diverged,
+            requested,
+            cert,
+            charged & ~mask,
         )
         infos = self._infos(shared, own)
         if res.diverged or res.truncated:

@@ -21,6 +21,7 @@ of ``gym.make_vec``:
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
@@ -36,6 +37,7 @@ from .episode import (
     disturbance_for,
     draw_initial_uniforms,
     initial_from_uniforms,
+    link_channel,
     make_core,
     sample_initial_state,
 )
@@ -113,6 +115,10 @@ class PlatoonVectorEnv(VectorEnv):
         self._weights = 1 << np.arange(cfg.n_links)
         self._all_valid = bool(self.model.valid.all())
         self._sl = self.observation_layout.slices
+        self._failed = np.zeros(K, dtype=np.int64)
+        channel, within = link_channel(self.options, self.model.valid, cfg.n_links)
+        self._links = None if channel is None else [channel] + [copy.deepcopy(channel) for _ in range(K - 1)]
+        self._within = np.asarray(within, dtype=np.int64)
 
     # ------------------------------------------------------------ helpers
     def _reset_rows(self, idx: np.ndarray, given: tuple[np.ndarray, np.ndarray] | None = None) -> None:
@@ -126,8 +132,12 @@ class PlatoonVectorEnv(VectorEnv):
                 u = np.array([draw_initial_uniforms(self._rngs[i], cfg) for i in idx])
                 given = initial_from_uniforms(u, cfg, self.options)
         self.core.reset(idx, given[0], given[1])
+        if self._links is not None:
+            for i in idx:
+                self._links[i].reset(self._rngs[i])
         self._replaced[idx] = False
         self._requested[idx] = self.core.topology[idx]
+        self._failed[idx] = 0
 
     def _observe(self, rows: np.ndarray | None = None, linear: np.ndarray | None = None) -> np.ndarray:
         """The observations of ``rows`` (all by default); ``linear``: their readout, when known."""
@@ -170,6 +180,7 @@ class PlatoonVectorEnv(VectorEnv):
             "diverged": diverged,
             "action_replaced": self._replaced.copy(),
             "requested_topology": self._requested.copy(),
+            "links_failed": self._failed.copy(),
         }
         infos: dict[str, Any] = {}
         for key, v in values.items():
@@ -242,17 +253,24 @@ class PlatoonVectorEnv(VectorEnv):
                 "uncertified_action='keep' applies the current topology instead"
             )
         applied = np.where(bad, c.topology[live], lm) if any_bad else lm
+        failed = 0
         if live.size:
             dist = None
             if opts.disturbed:
                 dist = disturbance_for([self._rngs[i] for i in live], self.config, opts, c.k[live])
-            res = c.advance(applied, dist, live if any_pending else None)
+            charged = None
+            if self._links is not None:  # the certified topology within the requested links that are up
+                up = np.array([self._links[i].draw(self._rngs[i]) for i in live], dtype=np.int64)
+                charged, applied = applied, self._within[applied & up]
+                failed = charged & ~applied
+            res = c.advance(applied, dist, live if any_pending else None, charged=charged)
         if not any_pending:
             linear = res.outputs
             jx, je, comm, total = res.J_x, res.J_e, res.comm, res.total
             diverged, truncated = res.diverged, res.truncated
             self._replaced[:] = bad
             self._requested[:] = lm
+            self._failed[:] = failed
         else:
             linear = np.empty((K, self._readout.shape[1]))
             if live.size:
@@ -265,6 +283,7 @@ class PlatoonVectorEnv(VectorEnv):
                 diverged[live], truncated[live] = res.diverged, res.truncated
                 self._replaced[live] = bad
                 self._requested[live] = lm
+                self._failed[live] = failed
         finished = diverged | truncated
         final = None
         if any_pending:  # NEXT_STEP: the ones that ended last step reset now
