@@ -7,7 +7,8 @@ coalitions, ``M_Λ``), `design` and `gains` (certified LMI gains), `closedloop`
 """
 
 from .config import DesignOptions, PlatoonConfig
-from .design import DesignError, TopologyGains, VerificationError
+from .design import TopologyGains
+from .errors import DesignError, VerificationError
 from .gains import GainTable, GainTableError, design_gains
 
 __all__ = [
