@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from coalenv.atomic import save_figure, write_json, write_text
+
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "RAYON_NUM_THREADS")
 
 
@@ -272,8 +274,8 @@ def run_bench(
         "ppo_steps": ppo_steps,
     }
     result = {"meta": meta, "rows": rows}
-    (out / "scaling.json").write_text(json.dumps(result, indent=1) + "\n")
-    (out / "scaling.md").write_text(scaling_markdown(result))
+    write_json(out / "scaling.json", result)
+    write_text(out / "scaling.md", scaling_markdown(result))
     try:
         plot_scaling(result, out / "scaling.png")
     except ImportError:
@@ -381,7 +383,7 @@ def plot_scaling(result: dict[str, Any], path: Path) -> Path:
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -389,7 +391,7 @@ def plot_scaling(result: dict[str, Any], path: Path) -> Path:
 def rewrite(out: Path) -> None:
     """Redraw ``scaling.md`` and ``scaling.png`` from ``scaling.json`` (no measurement)."""
     result = json.loads((out / "scaling.json").read_text())
-    (out / "scaling.md").write_text(scaling_markdown(result))
+    write_text(out / "scaling.md", scaling_markdown(result))
     plot_scaling(result, out / "scaling.png")
 
 

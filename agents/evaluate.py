@@ -10,8 +10,6 @@ against the lookahead oracle.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import re
 from dataclasses import dataclass
@@ -230,21 +228,39 @@ def markdown_table(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def output_paths(json_path: str | Path) -> tuple[Path, Path, Path]:
+    """The JSON, markdown and CSV files of ``--json PATH`` (the two others beside it)."""
+    p = Path(json_path)
+    return p, p.with_suffix(".md"), p.with_suffix(".csv")
+
+
+def check_outputs(json_path: str | Path | None, plots: str | Path | None) -> None:
+    """Fail before any episode when the outputs cannot be written: ``--json`` must name a .json
+    file (the markdown and CSV files beside it never take its name) in a folder this process
+    can write in, and ``--plots`` a folder it can write in or create."""
+    from coalenv.atomic import check_output_file, check_output_folder
+
+    if json_path:
+        check_output_file(json_path, ".json", "--json")
+    if plots:
+        check_output_folder(plots, "--plots")
+
+
 def write_outputs(doc: dict[str, Any], json_path: str | Path | None, plots: str | Path | None) -> list[Path]:
+    from coalenv.atomic import write_csv, write_json, write_text
+
+    check_outputs(json_path, plots)
     written = []
     if json_path:
-        p = Path(json_path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(doc, indent=1) + "\n")
-        md = p.with_suffix(".md")
-        md.write_text(markdown_table(doc) + "\n")
-        csv_path = p.with_suffix(".csv")
-        with open(csv_path, "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(["policy", "episode", *METRICS, "topologies"])
-            for name, e in doc["policies"].items():
-                for i, ep in enumerate(e["per_episode"]):
-                    w.writerow([name, i, *[ep[m] for m in METRICS], " ".join(map(str, ep["topologies"]))])
+        p, md, csv_path = output_paths(json_path)
+        write_json(p, doc)
+        write_text(md, markdown_table(doc) + "\n")
+        rows = [
+            [name, i, *[ep[m] for m in METRICS], " ".join(map(str, ep["topologies"]))]
+            for name, e in doc["policies"].items()
+            for i, ep in enumerate(e["per_episode"])
+        ]
+        write_csv(csv_path, ["policy", "episode", *METRICS, "topologies"], rows)
         written += [p, md, csv_path]
     if plots:
         written += plot_evaluation(doc, plots)
@@ -259,6 +275,7 @@ def run_platoon(doc: dict[str, Any]):
 
 
 def plot_evaluation(doc: dict[str, Any], outdir: str | Path) -> list[Path]:
+    from coalenv.atomic import save_figure
     from coalenv.plotting import pyplot_module
 
     plt = pyplot_module()
@@ -272,8 +289,7 @@ def plot_evaluation(doc: dict[str, Any], outdir: str | Path) -> list[Path]:
     ax.set_ylabel("total cost per episode")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    paths.append(outdir / "cost_boxplot.png")
-    fig.savefig(paths[-1], dpi=110)
+    paths.append(save_figure(fig, outdir / "cost_boxplot.png", dpi=110))
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(5.5, 4))
     markers = "o^sDvP*Xh<>"
@@ -293,8 +309,7 @@ def plot_evaluation(doc: dict[str, Any], outdir: str | Path) -> list[Path]:
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    paths.append(outdir / "control_vs_comm.png")
-    fig.savefig(paths[-1], dpi=110)
+    paths.append(save_figure(fig, outdir / "control_vs_comm.png", dpi=110))
     plt.close(fig)
     from coalenv.topology import paper_name
 
@@ -315,7 +330,6 @@ def plot_evaluation(doc: dict[str, Any], outdir: str | Path) -> list[Path]:
     axes[-1, 0].set_xlabel("decision (one per period); rows = episodes (up to 40)")
     cbar = fig.colorbar(im, ax=axes[:, 0].tolist(), ticks=range(n_masks), fraction=0.04)
     cbar.ax.set_yticklabels([paper_name(m, cfg) for m in range(n_masks)], fontsize=6)
-    paths.append(outdir / "topology_timelines.png")
-    fig.savefig(paths[-1], dpi=110)
+    paths.append(save_figure(fig, outdir / "topology_timelines.png", dpi=110))
     plt.close(fig)
     return paths

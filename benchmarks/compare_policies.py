@@ -14,7 +14,6 @@ paired 95 % CI excluding zero, for each of 3 seeds; PPO trains at >= 3000 env-st
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import re
@@ -31,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 from agents.common import RunConfig  # noqa: E402
 from agents.evaluate import evaluate, markdown_table  # noqa: E402
 from agents.train import train  # noqa: E402
+from coalenv.atomic import write_json, write_text  # noqa: E402
 
 
 def _done(out: Path, steps: int) -> bool:
@@ -156,11 +156,9 @@ def main() -> None:
         }
     lines += ["", "## Every policy and run", "", markdown_table(doc), ""]
     out = ROOT / "benchmarks" / "results" / "compare_policies.md"
-    out.write_text("\n".join(lines) + "\n")
+    write_text(out, "\n".join(lines) + "\n")
     slim = {n: {k: v for k, v in e.items() if k != "per_episode"} for n, e in pol.items()}
-    out.with_suffix(".json").write_text(
-        json.dumps({"groups": summary, "policies": slim, "train": train_info}, indent=1) + "\n"
-    )
+    write_json(out.with_suffix(".json"), {"groups": summary, "policies": slim, "train": train_info})
     print("\n".join(lines))
     print(f"wrote {out}")
 

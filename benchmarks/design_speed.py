@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coalenv import DesignOptions, PlatoonConfig  # noqa: E402
+from coalenv.atomic import write_text  # noqa: E402
 from coalenv.gains import SHIPPED_PATH, GainTable, design_table  # noqa: E402
 from coalenv.switching import SwitchingRule, worst_case_bruteforce  # noqa: E402
 
@@ -148,7 +149,7 @@ def main() -> None:
         "|---|---|---|---|",
     ]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
-    out.write_text("\n".join(lines) + "\n")
+    write_text(out, "\n".join(lines) + "\n")
     print(f"wrote {out}")
 
 

@@ -187,7 +187,10 @@ def main() -> None:
         "|---|---|---|---|",
     ]
     lines += [f"| {t} | {a} | {b} | {c} |" for t, a, b, c in rows]
-    out.write_text("\n".join(lines) + "\n")
+    sys.path.insert(0, str(ROOT))  # this tree's coalenv (the measured trees run in their own processes)
+    from coalenv.atomic import write_text
+
+    write_text(out, "\n".join(lines) + "\n")
     print(f"wrote {out}")
 
 

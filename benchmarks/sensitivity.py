@@ -18,6 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coalenv import DesignOptions, PlatoonConfig  # noqa: E402
+from coalenv.atomic import write_text  # noqa: E402
 from coalenv.cli import reproduce_summary  # noqa: E402
 from coalenv.experiment import check_paper_targets, reproduce  # noqa: E402
 from coalenv.gains import design_table  # noqa: E402
@@ -127,7 +128,7 @@ def main() -> None:
         "| coalitional topologies (1 s each) | targets met | dropped |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    out.write_text("\n".join(header + rows) + "\n")
+    write_text(out, "\n".join(header + rows) + "\n")
     print(f"wrote {out}")
 
 

@@ -190,7 +190,9 @@ def main() -> int:
     text = "\n".join(lines) + "\n"
     print(text)
     p = ROOT / "benchmarks" / "results" / "sweep_speed.md"
-    p.write_text(text)
+    from coalenv.atomic import write_text
+
+    write_text(p, text)
     print(f"wrote {p}")
     return 0
 

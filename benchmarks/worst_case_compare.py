@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 from agents.common import RunConfig  # noqa: E402
 from agents.evaluate import evaluate, summarize  # noqa: E402
 from coalenv import PlatoonConfig  # noqa: E402
+from coalenv.atomic import write_text  # noqa: E402
 from coalenv.experiment import reproduce  # noqa: E402
 from coalenv.gains import design_gains  # noqa: E402
 from coalenv.topology import paper_name  # noqa: E402
@@ -84,7 +85,7 @@ def main() -> None:
                 f"{e['comm']['mean']:.1f} | {e['links_mean']['mean']:.2f} | {d} |"
             )
         print(f"N={n}: box {box['total']['mean']:.1f}, ellipsoid {ell['total']['mean']:.1f}, diff {rel:+.2%}")
-    Path(args.out).write_text("\n".join(lines) + "\n")
+    write_text(args.out, "\n".join(lines) + "\n")
     print(f"wrote {args.out}")
 
 

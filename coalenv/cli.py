@@ -9,11 +9,10 @@ score every policy on the same held-out initial conditions.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 
+from .atomic import check_output_file, check_output_folder, write_json
 from .config import ANALYSIS_METHODS, OBSERVER_METHODS, DesignOptions, PlatoonConfig
 from .errors import CoalenvError
 from .switching import WORST_CASE_METHODS
@@ -29,6 +28,10 @@ def _load_config(path: str | None) -> PlatoonConfig:
 def cmd_design(args: argparse.Namespace) -> int:
     from .gains import design_table, stage_cache_dir
 
+    if args.out:  # before the design, not after
+        check_output_file(args.out, ".npz", "--out", kind="the gain table, an npz archive,")
+    if args.json:
+        check_output_file(args.json, ".json", "--json")
     config = _load_config(args.config)
     options = DesignOptions(processes=args.processes, observer=args.observer, analysis=args.analysis)
     cache = None if args.no_cache else stage_cache_dir()
@@ -59,10 +62,7 @@ def cmd_design(args: argparse.Namespace) -> int:
 
 
 def _write_json(path: str, payload: dict) -> None:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(payload, indent=2) + "\n")
-    print(f"wrote {p}")
+    print(f"wrote {write_json(path, payload, indent=2)}")
 
 
 def reproduce_summary(results: dict, horizon_steps: int) -> dict:
@@ -104,12 +104,11 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     if MAX_HORIZON_S < args.horizon < float("inf"):  # nan and inf are reported by reproduce()
         raise ValueError(f"horizon: expected at most {MAX_HORIZON_S:g} s but found {args.horizon!r}")
-    for path in (args.plots, args.json and str(Path(args.json).parent)):
-        if path:  # fail before the run when an output folder cannot be made
-            try:
-                Path(path).mkdir(parents=True, exist_ok=True)
-            except OSError as exc:
-                raise OSError(f"{path}: cannot create the output folder ({exc.strerror or exc})") from None
+    # fail before the run when an output cannot be written
+    if args.json:
+        check_output_file(args.json, ".json", "--json")
+    if args.plots:
+        check_output_folder(args.plots, "--plots")
     if args.plots:
         from .plotting import pyplot_module
 

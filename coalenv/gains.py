@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_npz
 from .config import DESIGN_FIELDS, DESIGN_VERSION, DesignOptions, PlatoonConfig
 from .design import TopologyGains, design_all, verify_topology
 from .errors import DesignError, GainTableError, VerificationError
@@ -116,11 +117,7 @@ class GainTable:
             "design_time": self.design_time,
         }
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-        return path
+        return write_npz(path, **arrays)
 
     @classmethod
     def load(

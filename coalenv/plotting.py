@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import save_figure
 from .experiment import Trajectory
 from .topology import n_topologies, paper_name
 
@@ -53,10 +54,8 @@ def plot_reproduction(results: dict[str, Trajectory], outdir: str | Path, config
         axes[0].legend(loc="upper right", fontsize=8)
         axes[-1].set_xlabel("time [s]")
         fig.tight_layout()
-        p = outdir / fname
-        fig.savefig(p, dpi=110)
+        paths.append(save_figure(fig, outdir / fname, dpi=110))
         plt.close(fig)
-        paths.append(p)
     tr = results["coalitional"]
     fig, ax = plt.subplots(figsize=(7, 2.4))
     dt = tr.period_steps * config.ts
@@ -73,8 +72,6 @@ def plot_reproduction(results: dict[str, Trajectory], outdir: str | Path, config
     ax.set_title("topology chosen by the LMI switcher")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    p = outdir / "topologies.png"
-    fig.savefig(p, dpi=110)
+    paths.append(save_figure(fig, outdir / "topologies.png", dpi=110))
     plt.close(fig)
-    paths.append(p)
     return paths
