@@ -11,12 +11,16 @@ from .common import ALGOS, ENV_IDS
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from coalenv.atomic import check_output_file, write_json
+
     from .common import check_name
     from .train import train
 
     check_name("algorithm", args.algo, ALGOS)
     if args.env is not None:
         check_name("env", args.env, ENV_IDS)
+    if args.json:
+        check_output_file(args.json, ".json", "--json")  # before training, not after
     path = train(
         args.algo,
         args.env,
@@ -31,6 +35,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         eval_freq=args.eval_freq,
         checkpoint_freq=args.checkpoint_freq,
         argv=["coalenv", *sys.argv[1:]] if argv_is_cli() else None,
+        empty_buffer=args.empty_buffer,
     )
     print(f"wrote {path}")
     if args.json:
@@ -41,6 +46,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         out = Path(args.out)
         summary = {"model": str(path), "train": (out / "train_time.txt").read_text().strip()}
+        summary["steps"] = json.loads((out / "train.json").read_text())
         hist = out / "eval" / "evaluations.npz"
         if hist.exists():
             with np.load(hist) as z:
@@ -48,10 +54,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                     "timesteps": z["timesteps"].tolist(),
                     "mean_reward": z["results"].mean(axis=1).tolist(),
                 }
-        p = Path(args.json)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(summary, indent=1) + "\n")
-        print(f"wrote {p}")
+        print(f"wrote {write_json(args.json, summary)}")
     return 0
 
 
@@ -61,10 +64,11 @@ def argv_is_cli() -> bool:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .common import RunConfig
-    from .evaluate import evaluate, markdown_table, write_outputs
+    from .evaluate import check_outputs, evaluate, markdown_table, write_outputs
 
     run = RunConfig.from_file(args.config)
     names = [n.strip() for n in args.policies.split(",") if n.strip()]
+    check_outputs(args.json, args.plots)  # before the episodes, not after
     doc = evaluate(names, run, episodes=args.episodes, seed=args.seed)
     print(markdown_table(doc))
     for p in write_outputs(doc, args.json, args.plots):
@@ -93,7 +97,12 @@ def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--eval-freq", type=int, default=20_000, help="env steps between validation runs")
     t.add_argument("--checkpoint-freq", type=int, default=20_000, help="env steps between checkpoints")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
-    t.add_argument("--json", help="write a summary (steps, time, validation curve) as JSON")
+    t.add_argument(
+        "--empty-buffer",
+        action="store_true",
+        help="with --resume: let an off-policy (DQN) run whose replay buffer file is missing resume with an empty one",
+    )
+    t.add_argument("--json", help="write a summary (steps, time, validation curve) to this .json")
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("evaluate", help="score policies on the same held-out initial conditions")
@@ -106,7 +115,7 @@ def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=0, help="selects the held-out set (never used in training)")
     e.add_argument("--config", help="run config .yml/.json (platoon and env options)")
-    e.add_argument("--json", help="write JSON here, and the CSV and markdown table beside it")
+    e.add_argument("--json", help="write JSON to this .json, and the CSV and markdown table beside it (.csv, .md)")
     e.add_argument("--plots", help="write the plots to this folder")
     e.set_defaults(func=cmd_evaluate)
     add_bench_command(sub)
@@ -122,8 +131,13 @@ def _int_list(text: str) -> list[int]:
 def cmd_bench(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from coalenv.atomic import check_output_file, check_output_folder, write_json
+
     from .bench import run_bench
 
+    check_output_folder(args.out, "--out")
+    if args.json:
+        check_output_file(args.json, ".json", "--json")
     design = args.sizes if args.design_sizes is None else args.design_sizes
     design = [n for n in design if n <= args.design_max_n]
     result = run_bench(
@@ -139,12 +153,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     )
     print(f"wrote {Path(args.out) / 'scaling.md'} (and .json, .png)")
     if args.json:
-        import json
-
-        p = Path(args.json)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(result, indent=1) + "\n")
-        print(f"wrote {p}")
+        print(f"wrote {write_json(args.json, result)}")
     return 0
 
 

@@ -37,7 +37,6 @@ driver as an archive, so a cluster needs no shared file system. ``OUT`` then hol
 from __future__ import annotations
 
 import contextlib
-import csv
 import difflib
 import hashlib
 import io
@@ -62,8 +61,10 @@ from typing import Any
 import numpy as np
 import yaml
 
+from coalenv.atomic import check_output_folder, save_figure, write_csv, write_json, write_text
 from coalenv.config import ConfigError, PlatoonConfig
-from coalenv.errors import SweepError
+from coalenv.errors import RunFolderError, SweepError
+from coalenv.runfolder import LOCK_NAME, check_folder_free, claim_folder
 
 from .common import ALGOS, ENV_IDS, MULTI_AGENT_ID, RunConfig
 
@@ -577,11 +578,11 @@ def train_and_evaluate(trial: Trial, folder: Path) -> dict[str, Any]:
     from .train import train
 
     run = trial.run_config()
-    (folder / "run_config.yml").write_text(yaml.safe_dump(run.to_dict(), sort_keys=False))
+    write_text(folder / "run_config.yml", yaml.safe_dump(run.to_dict(), sort_keys=False))
     hp_path = None
     if trial.hyperparams:
-        hp_path = folder / "hyperparams.yml"
-        hp_path.write_text(yaml.safe_dump({trial.env_id: trial.hyperparams}, sort_keys=False))
+        hp_text = yaml.safe_dump({trial.env_id: trial.hyperparams}, sort_keys=False)
+        hp_path = write_text(folder / "hyperparams.yml", hp_text)
     t0 = time.perf_counter()
     # design (or load) the gains in this process: a trial has one CPU, and the cached table is
     # what the envs then load (the cache key does not depend on the number of processes)
@@ -615,8 +616,9 @@ def train_and_evaluate(trial: Trial, folder: Path) -> dict[str, Any]:
     eval_cmd += ["--json", "evaluate/eval.json"] + (["--plots", "evaluate/plots"] if trial.plots else [])
     write_outputs(doc, folder / "evaluate" / "eval.json", folder / "evaluate" / "plots" if trial.plots else None)
     t2 = time.perf_counter()
-    (folder / "commands.txt").write_text(
-        "# run from this folder to redo the trial\n" + shlex.join(train_cmd) + "\n" + shlex.join(eval_cmd) + "\n"
+    write_text(
+        folder / "commands.txt",
+        "# run from this folder to redo the trial\n" + shlex.join(train_cmd) + "\n" + shlex.join(eval_cmd) + "\n",
     )
     label = next(iter(doc["policies"]))  # the trained model comes first
     entry = doc["policies"][label]
@@ -752,9 +754,7 @@ def ray_session(address: str | None = None, workers: int | None = None):
 
 
 def _write_json(path: Path, doc: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, default=str) + "\n")
-    os.replace(tmp, path)
+    write_json(path, doc, default=str)
 
 
 def _result_path(out: Path, t: Trial) -> Path:
@@ -797,6 +797,29 @@ class SweepResult:
         return [i for i, r in self.results.items() if r["status"] != "finished"]
 
 
+def _holds_sweep(out: Path) -> bool:
+    return out.is_dir() and any(p.name != LOCK_NAME for p in out.iterdir())
+
+
+def _check_sweep_folder(out: Path, resume: bool) -> None:
+    """Before Ray starts: the folder can be written, no live sweep holds it, and without
+    ``resume`` it holds no sweep. Creates nothing."""
+    check_output_folder(out, "--out")
+    check_folder_free(out, "--out")
+    if not resume and _holds_sweep(out):
+        raise RunFolderError(f"{out}: holds a sweep already; continue it with --resume or choose another --out")
+
+
+@contextlib.contextmanager
+def _claim_sweep_folder(out: Path, resume: bool):
+    """Hold ``out`` for the sweep (`claim_folder`); a sweep that finished into it meanwhile is
+    still refused without ``resume``."""
+    with claim_folder(out, "--out") as claim:
+        if not resume and _holds_sweep(out):
+            raise RunFolderError(f"{out}: holds a sweep already; continue it with --resume or choose another --out")
+        yield claim
+
+
 def run_sweep(
     spec: Mapping[str, Any] | str | Path,
     out: str | Path | None = None,
@@ -816,8 +839,7 @@ def run_sweep(
     out = Path(out) if out is not None else Path("sweeps") / sweep.name
     if out.exists() and not out.is_dir():
         raise SweepError(f"{out}: exists and is not a folder")
-    if not resume and out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out}: holds a sweep already; continue it with --resume or choose another --out")
+    _check_sweep_folder(out, resume)
     if sweep.engine == "tune":
         return _run_sweep_tune(sweep, out, address, workers, resume, trial_fn, log)
     done: dict[str, dict[str, Any]] = {}
@@ -833,8 +855,9 @@ def run_sweep(
     with contextlib.ExitStack() as stack:
         # Ray first: a bad address or a missing extra leaves no half-made sweep folder behind
         ray = stack.enter_context(ray_session(address, workers)) if pending else None
+        stack.enter_context(_claim_sweep_folder(out, resume))
         (out / "trials").mkdir(parents=True, exist_ok=True)
-        (out / "spec.yml").write_text(yaml.safe_dump(sweep.spec, sort_keys=False))
+        write_text(out / "spec.yml", yaml.safe_dump(sweep.spec, sort_keys=False))
         planned = [{"id": t.id, "params": t.params} for t in sweep.trials]
         _write_json(out / "sweep.json", {"name": sweep.name, "swept": sweep.swept, "trials": planned})
         log(
@@ -926,9 +949,9 @@ def _run_sweep_tune(sweep: Sweep, out: Path, address, workers, resume, trial_fn,
                     done_before.add(p.parent.name)
     for note in sweep.notes:
         log(note)
-    with ray_session(address, workers):
+    with ray_session(address, workers), _claim_sweep_folder(out, resume):
         (out / "trials").mkdir(parents=True, exist_ok=True)
-        (out / "spec.yml").write_text(yaml.safe_dump(sweep.spec, sort_keys=False))
+        write_text(out / "spec.yml", yaml.safe_dump(sweep.spec, sort_keys=False))
         storage = out / "tune"
         storage.mkdir(exist_ok=True)
         name = f"{sweep.name}-{len(list(storage.glob(sweep.name + '-*'))) + 1}"
@@ -1149,51 +1172,32 @@ def markdown_results(sweep: Sweep, rows: list[dict[str, Any]], results: Mapping[
 def gather(sweep: Sweep, results: Mapping[str, dict[str, Any]], out: Path) -> list[Path]:
     """Write results.csv/.md (groups), trials.csv (one row per trial) and a plot per swept variable."""
     rows = group_table(sweep, results)
-    written = []
-    p = out / "results.csv"
-    with open(p, "w", newline="") as fh:
-        w = csv.writer(fh)
-        cols = [m for m, *_ in TABLE_METRICS]
-        w.writerow(
-            [*sweep.group_vars, "n_seeds", "n_trials", "n_failed", *[f"{m}{s}" for m in cols for s in ("", "_std")]]
-            + ["lmi_total", "train_s"]
+    cols = [m for m, *_ in TABLE_METRICS]
+    head = [*sweep.group_vars, "n_seeds", "n_trials", "n_failed", *[f"{m}{s}" for m in cols for s in ("", "_std")]]
+    table = [
+        [
+            *(r[v] for v in sweep.group_vars),
+            len(r["seeds"]),
+            r["trials"],
+            len(r["failed"]),
+            *(r[f"{m}{s}"] for m in cols for s in ("", "_std")),
+            r["lmi_total"],
+            r["train_s"],
+        ]
+        for r in rows
+    ]
+    written = [write_csv(out / "results.csv", [*head, "lmi_total", "train_s"], table)]
+    written.append(write_text(out / "results.md", markdown_results(sweep, rows, results)))
+    per_trial = []
+    for t in sweep.trials:
+        r = results[t.id]
+        m = r["metrics"] or {}
+        per_trial.append(
+            [t.id, *(t.params[v] for v in sweep.swept), r["status"], r["attempts"], *(m.get(c) for c in cols)]
+            + [r["error"] or ""]
         )
-        for r in rows:
-            vals = [r[f"{m}{s}"] for m in cols for s in ("", "_std")]
-            w.writerow(
-                [
-                    *(r[v] for v in sweep.group_vars),
-                    len(r["seeds"]),
-                    r["trials"],
-                    len(r["failed"]),
-                    *vals,
-                    r["lmi_total"],
-                    r["train_s"],
-                ]
-            )
-    written.append(p)
-    p = out / "results.md"
-    p.write_text(markdown_results(sweep, rows, results))
-    written.append(p)
-    p = out / "trials.csv"
-    with open(p, "w", newline="") as fh:
-        w = csv.writer(fh)
-        cols = [m for m, *_ in TABLE_METRICS]
-        w.writerow(["id", *sweep.swept, "status", "attempts", *cols, "error"])
-        for t in sweep.trials:
-            r = results[t.id]
-            m = r["metrics"] or {}
-            w.writerow(
-                [
-                    t.id,
-                    *(t.params[v] for v in sweep.swept),
-                    r["status"],
-                    r["attempts"],
-                    *(m.get(c) for c in cols),
-                    r["error"] or "",
-                ]
-            )
-    written.append(p)
+    head = ["id", *sweep.swept, "status", "attempts", *cols, "error"]
+    written.append(write_csv(out / "trials.csv", head, per_trial))
     written += plot_sweep(sweep, rows, out / "plots")
     return written
 
@@ -1241,8 +1245,7 @@ def plot_sweep(sweep: Sweep, rows: list[dict[str, Any]], outdir: Path) -> list[P
         if len(lines) > 1 and len(lines) <= 12:
             ax.legend(fontsize=6)
         fig.tight_layout()
-        paths.append(outdir / f"{var}.png")
-        fig.savefig(paths[-1], dpi=110)
+        paths.append(save_figure(fig, outdir / f"{var}.png", dpi=110))
         plt.close(fig)
     return paths
 

@@ -9,12 +9,18 @@ import signal
 import sys
 import threading
 import time
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from coalenv.atomic import publish, save_model, save_replay_buffer, write_json, write_text
 from coalenv.config import ConfigError
+from coalenv.errors import CheckpointError, NoCheckpointError, RunFolderError
+from coalenv.runfolder import claim_folder
 
 from .common import ALGOS, HYPERPARAMS_DIR, FixedInitialStates, RunConfig, check_name, validation_initial_states
 
@@ -93,22 +99,56 @@ def make_train_env(run: RunConfig, n_envs: int, seed: int):
     return make_vec_env(run.env_id, n_envs=n_envs, seed=seed, env_kwargs=run.env_kwargs())
 
 
-def latest_checkpoint(out: Path) -> Path | None:
-    best, best_steps = None, -1
-    for p in (out / "checkpoints").glob(f"{CHECKPOINT_PREFIX}_*_steps.zip"):
+def checkpoints(out: Path) -> list[Path]:
+    """The checkpoints in ``out/checkpoints``, newest (most steps) first."""
+    found = []
+    for p in (Path(out) / "checkpoints").glob(f"{CHECKPOINT_PREFIX}_*_steps.zip"):
         m = re.fullmatch(rf"{CHECKPOINT_PREFIX}_(\d+)_steps\.zip", p.name)
-        if m and int(m.group(1)) > best_steps:
-            best, best_steps = p, int(m.group(1))
-    return best
+        if m:
+            found.append((int(m.group(1)), p))
+    return [p for _, p in sorted(found, reverse=True)]
+
+
+def latest_checkpoint(out: Path) -> Path | None:
+    found = checkpoints(out)
+    return found[0] if found else None
+
+
+def replay_buffer_path(ckpt: Path) -> Path:
+    """The replay buffer saved with ``ckpt`` (Stable-Baselines3's CheckpointCallback name)."""
+    steps = re.search(r"_(\d+)_steps", ckpt.name).group(1)
+    return ckpt.with_name(f"{CHECKPOINT_PREFIX}_replay_buffer_{steps}_steps.pkl")
+
+
+def checkpoint_steps(ckpt: Path) -> int:
+    """``num_timesteps`` stored in a checkpoint; `CheckpointError` naming the file when it cannot be read."""
+    import json
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(ckpt) as z:
+            steps = json.loads(z.read("data"))["num_timesteps"]
+    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile, zlib.error) as exc:
+        raise CheckpointError(f"{ckpt}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise CheckpointError(f"{ckpt}: num_timesteps: expected an integer >= 0 but found {steps!r}")
+    return steps
 
 
 def save_checkpoint(model: Any, out: Path) -> Path:
-    path = out / "checkpoints" / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    model.save(path)
-    if hasattr(model, "replay_buffer") and model.replay_buffer is not None:
-        model.save_replay_buffer(path.with_name(path.stem + "_replay_buffer.pkl"))
+    """``out/checkpoints/model_STEPS_steps.zip``, each file written whole. An off-policy model's
+    replay buffer is written first, so that a checkpoint zip never lacks the buffer saved with it."""
+    path = Path(out) / "checkpoints" / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
+    if getattr(model, "replay_buffer", None) is not None:
+        save_replay_buffer(model, replay_buffer_path(path))
+    save_model(model, path)
     return path
+
+
+def _check_fresh(out: Path, resume: bool) -> None:
+    """Without ``resume``, ``out`` must hold no run (no model, no checkpoint)."""
+    if not resume and ((out / "model.zip").exists() or latest_checkpoint(out) is not None):
+        raise RunFolderError(f"{out}: holds a run already; continue it with --resume or choose another --out")
 
 
 def train(
@@ -125,8 +165,15 @@ def train(
     eval_freq: int = 20_000,
     checkpoint_freq: int = 20_000,
     argv: list[str] | None = None,
+    empty_buffer: bool = False,
 ) -> Path:
-    """Train, checkpoint and save; returns the path of the final model."""
+    """Train, checkpoint and save; returns the path of the final model.
+
+    ``out`` is held by this run while it trains (`coalenv.runfolder.claim_folder`): a second run
+    into it fails at once. ``resume`` continues from the newest checkpoint that loads and trains
+    the remaining steps; an off-policy (DQN) checkpoint resumes with its replay buffer, or with an
+    empty one only when ``empty_buffer`` is set. ``out/train.json`` records the step accounting.
+    """
     cls = algo_class(algo)
     run = RunConfig.from_file(config, env_id)
     if run.multi_agent and algo == "dqn":
@@ -144,54 +191,126 @@ def train(
             raise ValueError(f"{name}: expected an integer >= 1 but found {v!r}")
     policy = hp.pop("policy", "MlpPolicy")
     out = Path(out)
-    if not resume and ((out / "model.zip").exists() or latest_checkpoint(out) is not None):
-        raise FileExistsError(f"{out}: holds a run already; continue it with --resume or choose another --out")
-    start = latest_checkpoint(out) if resume else None
-    if resume:
-        if start is None:
-            raise FileNotFoundError(f"--resume: no checkpoint in {out / 'checkpoints'}")
-        _check_resume_matches(out, algo, run, seed, n_envs, hp, policy)
-    out.mkdir(parents=True, exist_ok=True)
+    if resume and latest_checkpoint(out) is None:
+        raise NoCheckpointError(f"--resume: no checkpoint in {out / 'checkpoints'}")
+    _check_fresh(out, resume)
+    with claim_folder(out, "--out"):
+        _check_fresh(out, resume)  # again once held: a run that held the folder until now may have finished
+        if resume:
+            _check_resume_matches(out, algo, run, seed, n_envs, hp, policy)
+        spec = _RunSpec(cls, algo, run, timesteps, seed, n_envs, hp, policy, out)
+        return _train_held(spec, resume, progress, eval_freq, checkpoint_freq, argv, empty_buffer)
+
+
+@dataclass(frozen=True)
+class _RunSpec:
+    cls: Any
+    algo: str
+    run: RunConfig
+    timesteps: int
+    seed: int
+    n_envs: int
+    hp: dict[str, Any]
+    policy: str
+    out: Path
+
+
+@dataclass
+class _Resumed:
+    model: Any
+    venv: Any
+    path: Path
+    steps: int
+    skipped: list[tuple[Path, str]]
+    empty_buffer: bool
+
+
+def _resume_model(spec: _RunSpec, empty_buffer: bool, log: Callable[[str], None] = print) -> _Resumed:
+    """The newest checkpoint of ``spec.out`` that loads, with a training env of its own seed.
+
+    A checkpoint that does not load (truncated, corrupt, or its replay buffer unreadable) is
+    skipped with a message naming it. An off-policy model whose replay buffer file is missing is
+    a `CheckpointError` unless ``empty_buffer``.
+    """
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+    out = spec.out
+    skipped: list[tuple[Path, str]] = []
+    for ckpt in checkpoints(out):
+        try:
+            done = checkpoint_steps(ckpt)
+        except CheckpointError as exc:
+            skipped.append((ckpt, str(exc).removeprefix(f"{ckpt}: ")))
+            log(f"--resume: skipping {ckpt}: {skipped[-1][1]}")
+            continue
+        # a fresh env seed for the rest of the run, derived from the steps done
+        venv = make_train_env(spec.run, spec.n_envs, (spec.seed + done) % (MAX_TRAIN_SEED + 1))
+        buf = None
+        try:
+            model = spec.cls.load(ckpt, env=venv, device="cpu", tensorboard_log=str(out / "tb"))
+            if isinstance(model, OffPolicyAlgorithm):
+                legacy = ckpt.with_name(ckpt.stem + "_replay_buffer.pkl")  # the name before SB3's
+                buf = next((b for b in (replay_buffer_path(ckpt), legacy) if b.exists()), None)
+                if buf is not None:
+                    model.load_replay_buffer(buf)
+        except Exception as exc:  # a damaged file fails in zip, json, pickle or torch code alike
+            venv.close()
+            what = f"{ckpt}" if buf is None else f"{ckpt} (replay buffer {buf.name})"
+            reason = f"does not load ({type(exc).__name__}: {' '.join(str(exc).split())[:200]})"
+            skipped.append((ckpt, reason))
+            log(f"--resume: skipping {what}: {reason}")
+            continue
+        off_policy = isinstance(model, OffPolicyAlgorithm)
+        if off_policy and buf is None and not empty_buffer:
+            venv.close()
+            raise CheckpointError(
+                f"--resume: {ckpt}: its replay buffer {replay_buffer_path(ckpt).name} is missing; resuming without "
+                f"it forgets {done} steps of experience; pass --empty-buffer to resume with an empty replay buffer"
+            )
+        if off_policy and buf is None:
+            log(f"--resume: {ckpt.name} has no replay buffer: resuming with an empty one (--empty-buffer)")
+        return _Resumed(model, venv, ckpt, done, skipped, off_policy and buf is None)
+    reasons = "; ".join(f"{p.name}: {r}" for p, r in skipped)
+    raise NoCheckpointError(
+        f"--resume: no checkpoint in {out / 'checkpoints'}" + (f" loads ({reasons})" if skipped else "")
+    )
+
+
+def _train_held(spec: _RunSpec, resume, progress, eval_freq, checkpoint_freq, argv, empty_buffer) -> Path:
+    """`train` once ``spec.out`` is held."""
+    import copy
+
     import torch
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.callbacks import CallbackList
 
+    algo, out, timesteps = spec.algo, spec.out, spec.timesteps
     torch.set_num_threads(1)
-    venv = None
-    if start is not None:
-        import zipfile
-
-        with zipfile.ZipFile(start) as z:  # steps done, to derive a fresh env seed for the rest
-            done_steps = int(re.search(rb'"num_timesteps": (\d+)', z.read("data")).group(1))
-        venv = make_train_env(run, n_envs, (seed + done_steps) % (MAX_TRAIN_SEED + 1))
-        model = cls.load(start, env=venv, device="cpu", tensorboard_log=str(out / "tb"))
-        for buf in (start.with_name(start.stem + "_replay_buffer.pkl"), _sb3_buffer_name(start)):
-            if buf.exists():
-                model.load_replay_buffer(buf)
-                break
-        done = model.num_timesteps
+    start, done, skipped, emptied = None, 0, [], False
+    if resume:
+        r = _resume_model(spec, empty_buffer)
+        model, venv, start, done, skipped, emptied = r.model, r.venv, r.path, r.steps, r.skipped, r.empty_buffer
         if done >= timesteps:
             print(f"{out}: already at {done} >= {timesteps} steps; nothing to train")
         else:
-            print(f"resuming {start.name} at {done} steps")
+            used = f"{start.name} (the newest that loads)" if skipped else start.name
+            print(f"resuming {used} at {done} steps; training {timesteps - done} more to {timesteps}")
     else:
-        import copy
-
-        venv = make_train_env(run, n_envs, seed)
+        venv = make_train_env(spec.run, spec.n_envs, spec.seed)
         # SB3 adds objects (e.g. A2C's optimizer class) to policy_kwargs in place: pass a copy
-        model = cls(
-            policy, venv, seed=seed, device="cpu", tensorboard_log=str(out / "tb"), verbose=0, **copy.deepcopy(hp)
+        model = spec.cls(
+            spec.policy,
+            venv,
+            seed=spec.seed,
+            device="cpu",
+            tensorboard_log=str(out / "tb"),
+            verbose=0,
+            **copy.deepcopy(spec.hp),
         )
-        done = 0
-        _write_run_files(out, algo, run, timesteps, seed, n_envs, hp, policy)
+        _write_run_files(out, algo, spec.run, timesteps, spec.seed, spec.n_envs, spec.hp, spec.policy)
     _append_command(out, argv)
     slots = venv.num_envs  # the multi-agent adapter has one slot per car and copy
-    eval_cb = _eval_callback(run, out, eval_freq, slots, resume=start is not None)
-    ckpt_cb = CheckpointCallback(
-        save_freq=max(1, checkpoint_freq // slots),
-        save_path=str(out / "checkpoints"),
-        name_prefix=CHECKPOINT_PREFIX,
-        save_replay_buffer=algo == "dqn",
-    )
+    eval_cb = _eval_callback(spec.run, out, eval_freq, slots, resume=start is not None)
+    ckpt_cb = _checkpoint_callback(out, checkpoint_freq)
     stop = _interrupt_callback()
     callbacks = CallbackList([c for c in (ckpt_cb, eval_cb, stop) if c is not None])
     remaining = max(0, timesteps - done)
@@ -218,52 +337,117 @@ def train(
         if algo in ("ppo", "a2c"):
             # the unfinished rollout was never trained on: count only the steps that were
             model.num_timesteps = stop.rollout_start
+        else:
+            # an off-policy model stops before the last step's transitions are stored
+            model.num_timesteps = max(done, model.num_timesteps - slots)
         path = save_checkpoint(model, out)
         print(f"interrupted at {model.num_timesteps} trained steps; checkpoint {path} (continue with --resume)")
         venv.close()
         raise KeyboardInterrupt
     elapsed = time.perf_counter() - t0
-    final = out / "model.zip"
-    model.save(final)
+    final = save_model(model, out / "model.zip")
     save_checkpoint(model, out)
     ran = model.num_timesteps - done
-    (out / "train_time.txt").write_text(
-        f"{model.num_timesteps} steps; {ran} this run in {elapsed:.1f} s ({ran / max(elapsed, 1e-9):.0f} env-steps/s)\n"
-    )
+    rate = ran / max(elapsed, 1e-9)
+    line = f"{model.num_timesteps} steps; {ran} this run in {elapsed:.1f} s ({rate:.0f} env-steps/s)"
+    write_text(out / "train_time.txt", line + "\n")
+    accounting = {
+        "algo": algo,
+        "total_timesteps": timesteps,
+        "num_timesteps": model.num_timesteps,
+        "resumed_from": None if start is None else str(start.relative_to(out)),
+        "steps_from_checkpoint": done,
+        "steps_trained": ran,
+        "skipped_checkpoints": [{"file": str(p.relative_to(out)), "reason": r} for p, r in skipped],
+        "empty_replay_buffer": emptied,
+        "train_s": elapsed,
+    }
+    write_json(out / "train.json", accounting)
+    if model.num_timesteps != timesteps and ran:
+        print(f"trained {model.num_timesteps} steps for the {timesteps} asked: {algo} trains whole rollouts")
     venv.close()
     return final
 
 
-def _sb3_buffer_name(ckpt: Path) -> Path:
-    """SB3's CheckpointCallback name of the replay buffer saved with ``ckpt``."""
-    steps = re.search(r"_(\d+)_steps", ckpt.name).group(1)
-    return ckpt.with_name(f"{CHECKPOINT_PREFIX}_replay_buffer_{steps}_steps.pkl")
+def _checkpoint_callback(out: Path, every: int):
+    """Checkpoints at rollout starts: the first one at or past each multiple of ``every`` steps.
+
+    There, and only there, a model's ``num_timesteps`` is what its weights were trained on: an
+    on-policy model has just trained on every rollout it collected, and an off-policy one holds
+    every step in its replay buffer (mid-rollout, an on-policy model has collected steps it never
+    trains on, and an off-policy one has counted a step it has not yet stored).
+    """
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class RolloutCheckpoints(BaseCallback):
+        def _next(self) -> int:
+            return (self.model.num_timesteps // every + 1) * every
+
+        def _on_training_start(self) -> None:
+            self.due = self._next()
+
+        def _on_rollout_start(self) -> None:
+            if self.model.num_timesteps >= self.due:
+                save_checkpoint(self.model, out)
+                self.due = self._next()
+
+        def _on_step(self) -> bool:
+            return True
+
+    return RolloutCheckpoints()
 
 
 def _eval_callback(run: RunConfig, out: Path, eval_freq: int, slots: int, resume: bool):
-    """EvalCallback on the fixed validation set; on resume it keeps the earlier history."""
+    """EvalCallback on the fixed validation set; on resume it keeps the earlier history.
+
+    SB3's callback writes ``evaluations.npz`` and ``best_model.zip`` in place; here the history is
+    written to a hidden staging name and renamed over ``eval/evaluations.npz``, and the best model
+    is saved whole, so that a run killed while writing leaves the previous files intact.
+    """
     if run.multi_agent:
         return None  # the validation set is scored by `coalenv evaluate`
+    import zipfile
+
     import numpy as np
-    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
     from stable_baselines3.common.monitor import Monitor
 
+    hist = out / "eval" / "evaluations.npz"
+    staging = out / "eval" / ".evaluations-staging"  # np.savez adds .npz
+
+    class SaveBest(BaseCallback):
+        def _on_step(self) -> bool:
+            save_model(self.model, out / "best" / "best_model.zip")
+            return True
+
+    class WholeFileEval(EvalCallback):
+        def _on_step(self) -> bool:
+            n = len(self.evaluations_timesteps)
+            go_on = super()._on_step()
+            if len(self.evaluations_timesteps) > n:
+                publish(staging.with_name(staging.name + ".npz"), hist)
+            return go_on
+
     eval_env = Monitor(FixedInitialStates(run.make_env(), validation_initial_states(run)))
-    cb = EvalCallback(
+    cb = WholeFileEval(
         eval_env,
+        callback_on_new_best=SaveBest(),
         n_eval_episodes=len(eval_env.env.states),
         eval_freq=max(1, eval_freq // slots),
-        best_model_save_path=str(out / "best"),
         log_path=str(out / "eval"),
         deterministic=True,
         verbose=0,
     )
-    hist = out / "eval" / "evaluations.npz"
+    cb.log_path = str(staging)
     if resume and hist.exists():
-        with np.load(hist) as z:
-            cb.evaluations_timesteps = list(z["timesteps"])
-            cb.evaluations_results = [list(r) for r in z["results"]]
-            cb.evaluations_length = [list(r) for r in z["ep_lengths"]]
+        try:
+            with np.load(hist) as z:
+                cb.evaluations_timesteps = list(z["timesteps"])
+                cb.evaluations_results = [list(r) for r in z["results"]]
+                cb.evaluations_length = [list(r) for r in z["ep_lengths"]]
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            print(f"--resume: {hist}: unreadable ({type(exc).__name__}); the validation history starts afresh")
+            cb.evaluations_timesteps, cb.evaluations_results, cb.evaluations_length = [], [], []
         if cb.evaluations_results:
             cb.best_mean_reward = float(max(np.mean(r) for r in cb.evaluations_results))
     return cb
@@ -294,24 +478,32 @@ def _interrupt_callback():
 
 def _check_resume_matches(out: Path, algo: str, run: RunConfig, seed: int, n_envs: int, hp, policy) -> None:
     """--resume must continue the same run: algorithm, env, config, seed, envs and hyperparameters."""
-    saved_args = yaml.safe_load((out / "args.yml").read_text())
-    saved_cfg = yaml.safe_load((out / "config.yml").read_text())
+    saved = {}
+    for name in ("args.yml", "config.yml"):
+        try:
+            saved[name] = yaml.safe_load((out / name).read_text())
+        except (OSError, yaml.YAMLError) as exc:
+            raise CheckpointError(f"--resume: {out / name}: cannot read the run's {name} ({exc})") from None
+        if not isinstance(saved[name], dict):
+            raise CheckpointError(f"--resume: {out / name}: expected a mapping")
+    saved_args, saved_cfg = saved["args.yml"], saved["config.yml"]
     now = {"algo": algo, "env": run.env_id, "seed": seed, "n_envs": n_envs, "policy": policy, "hyperparams": hp}
     diff = [k for k, v in now.items() if saved_args.get(k) != v]
     if saved_cfg != yaml.safe_load(yaml.safe_dump(run.to_dict(), sort_keys=False)):
         diff.append("config")
     if diff:
-        raise ValueError(f"--resume: {out} was trained with other {diff}; resume with the same arguments")
+        raise ConfigError(f"--resume: {out} was trained with other {diff}; resume with the same arguments")
 
 
 def _append_command(out: Path, argv: list[str] | None) -> None:
     cmd = argv if argv is not None else sys.argv
-    with open(out / "command.txt", "a") as fh:
-        fh.write(shlex.join(cmd) + "\n")
+    log = out / "command.txt"
+    before = log.read_text() if log.exists() else ""
+    write_text(log, before + shlex.join(cmd) + "\n")
 
 
 def _write_run_files(out: Path, algo, run: RunConfig, timesteps, seed, n_envs, hp, policy) -> None:
-    (out / "config.yml").write_text(yaml.safe_dump(run.to_dict(), sort_keys=False))
+    write_text(out / "config.yml", yaml.safe_dump(run.to_dict(), sort_keys=False))
     args = {
         "algo": algo,
         "env": run.env_id,
@@ -321,4 +513,4 @@ def _write_run_files(out: Path, algo, run: RunConfig, timesteps, seed, n_envs, h
         "policy": policy,
         "hyperparams": hp,
     }
-    (out / "args.yml").write_text(yaml.safe_dump(args, sort_keys=False))
+    write_text(out / "args.yml", yaml.safe_dump(args, sort_keys=False))

@@ -56,6 +56,10 @@ class CheckpointError(CoalenvError, RuntimeError):
     """No checkpoint can be resumed from, or a resume would not be exact."""
 
 
+class NoCheckpointError(CheckpointError, FileNotFoundError):
+    """A resume finds no checkpoint that loads (also a `FileNotFoundError`)."""
+
+
 __all__ = [
     "CheckpointError",
     "CoalenvError",
@@ -63,6 +67,7 @@ __all__ = [
     "ConfigTypeError",
     "DesignError",
     "GainTableError",
+    "NoCheckpointError",
     "RunFolderError",
     "SweepError",
     "UnknownKeyError",

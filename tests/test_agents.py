@@ -170,12 +170,14 @@ def test_disturbed_evaluation_is_repeatable_and_paired():
 
 
 def test_resume_with_other_arguments_is_refused(tmp_path):
-    from agents.train import _sb3_buffer_name
+    from agents.train import replay_buffer_path
 
     out = tmp_path / "run"
     train("dqn", "coalenv/Platoon-v0", 600, 0, out, n_envs=2, progress=False, checkpoint_freq=300)
     sb3_buffers = sorted((out / "checkpoints").glob("model_replay_buffer_*_steps.pkl"))
-    assert sb3_buffers and _sb3_buffer_name(out / "checkpoints" / "model_300_steps.zip") == sb3_buffers[0]
+    # checkpoints are taken at rollout starts: DQN's rollouts are train_freq 4 x 2 envs = 8 steps,
+    # so the first one at or past 300 steps is at 304
+    assert sb3_buffers and replay_buffer_path(out / "checkpoints" / "model_304_steps.zip") == sb3_buffers[0]
     with pytest.raises(ValueError, match=r"trained with other \['seed'\]"):
         train("dqn", "coalenv/Platoon-v0", 1200, 5, out, n_envs=2, progress=False, resume=True)
     train("dqn", "coalenv/Platoon-v0", 1200, 0, out, n_envs=2, progress=False, resume=True)
