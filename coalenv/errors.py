@@ -65,6 +65,10 @@ class CacheWarning(UserWarning):
     """
 
 
+class NoCheckpointError(CheckpointError, FileNotFoundError):
+    """A resume finds no checkpoint that loads (also a `FileNotFoundError`)."""
+
+
 __all__ = [
     "CacheWarning",
     "CheckpointError",
@@ -73,6 +77,7 @@ __all__ = [
     "ConfigTypeError",
     "DesignError",
     "GainTableError",
+    "NoCheckpointError",
     "RunFolderError",
     "SweepError",
     "UnknownKeyError",

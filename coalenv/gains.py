@@ -30,10 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_npz
 from .config import DESIGN_FIELDS, DESIGN_VERSION, DesignOptions, PlatoonConfig
 from .design import TopologyGains, design_all, transient_reason, verify_topology
 from .errors import CacheWarning, ConfigTypeError, DesignError, GainTableError, VerificationError
-from .stagecache import checksum, write_npz
+from .stagecache import checksum
 from .topology import n_links_on, n_topologies, paper_name
 
 FORMAT_VERSION = 1
@@ -148,8 +149,7 @@ class GainTable:
         meta = json.loads(json.dumps(meta))
         meta["checksum"] = checksum(arrays, meta)
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-        write_npz(path, arrays)
-        return path
+        return write_npz(path, **arrays)
 
     @classmethod
     def load(

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import warnings
 import zipfile
 from collections.abc import Mapping
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_npz
 from .errors import CacheWarning
 
 STAGES = ("controller", "observer", "analysis")
@@ -62,18 +62,6 @@ def checksum(arrays: Mapping[str, np.ndarray], meta: Mapping[str, object]) -> st
     rest = {k: v for k, v in meta.items() if k != "checksum"}
     h.update(json.dumps(rest, sort_keys=True, separators=(",", ":")).encode())
     return h.hexdigest()
-
-
-def write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    """``np.savez`` to a temporary name in the same folder, then renamed onto ``path``."""
-    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 class StageCache:
@@ -142,6 +130,6 @@ class StageCache:
             payload = json.loads(json.dumps({**meta, "stage": stage, "key": key}))
             payload["checksum"] = checksum(arrays, payload)
             meta_bytes = np.frombuffer(json.dumps(payload).encode(), dtype=np.uint8)
-            write_npz(self.path(stage, key), {"meta": meta_bytes, **arrays})
+            write_npz(self.path(stage, key), meta=meta_bytes, **arrays)
         except OSError as exc:  # a read-only cache is not fatal
             warnings.warn(f"could not write the design cache entry for {stage}: {exc}", CacheWarning, stacklevel=2)
