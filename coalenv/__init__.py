@@ -7,10 +7,13 @@ coalitions, ``M_Λ``), `design` and `gains` (certified LMI gains), `closedloop`
 """
 
 from .config import DesignOptions, PlatoonConfig
-from .design import DesignError, TopologyGains, VerificationError
-from .gains import GainTable, GainTableError, design_gains
+from .design import TopologyGains
+from .errors import CoalenvError, ConfigError, DesignError, GainTableError, VerificationError
+from .gains import GainTable, design_gains
 
 __all__ = [
+    "CoalenvError",
+    "ConfigError",
     "DesignError",
     "DesignOptions",
     "GainTable",

@@ -30,7 +30,7 @@ import numpy as np
 
 from .closedloop import closed_loop_matrix, masked_plant
 from .config import DesignOptions, PlatoonConfig
-from .errors import VerificationError
+from .errors import DesignError, VerificationError  # noqa: F401  (re-exported: coalenv.design.DesignError)
 from .lmi import Problem, stage_settings
 from .model import Plant, observer_matrix, plant
 from .stagecache import StageCache, digest
