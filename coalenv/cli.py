@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from .config import ANALYSIS_METHODS, OBSERVER_METHODS, DesignOptions, PlatoonConfig
-from .errors import CoalenvError
+from .errors import CoalenvError, ConfigError
 from .switching import WORST_CASE_METHODS
 
 #: Longest horizon `coalenv reproduce` accepts [s] (1000 s takes about 4 s).
@@ -103,7 +103,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     if MAX_HORIZON_S < args.horizon < float("inf"):  # nan and inf are reported by reproduce()
-        raise ValueError(f"horizon: expected at most {MAX_HORIZON_S:g} s but found {args.horizon!r}")
+        raise ConfigError(f"horizon: expected at most {MAX_HORIZON_S:g} s but found {args.horizon!r}")
     for path in (args.plots, args.json and str(Path(args.json).parent)):
         if path:  # fail before the run when an output folder cannot be made
             try:
@@ -202,9 +202,9 @@ def main(argv: list[str] | None = None, extra=None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
-    except (CoalenvError, ValueError, TypeError, RuntimeError, OSError, ImportError) as exc:
-        # a user error (bad input, unusable file, missing extra): one line; anything else is a bug
-        # and keeps its traceback
+    except (CoalenvError, OSError, ModuleNotFoundError) as exc:
+        # a user error (bad input, an unusable or missing file, a missing extra): one line and
+        # status 2; anything else is a bug and keeps its traceback
         msg = " ".join(str(exc).split()) or type(exc).__name__
         print(f"coalenv {args.command}: error: {msg}", file=sys.stderr)
         return 2

@@ -3,22 +3,25 @@
 `PlatoonConfig` fixes the plant, the cost, the communication graph and the
 observer set-up (SPEC section 2).  `DesignOptions` fixes how the LMIs are
 solved.  Both are frozen dataclasses; every field is checked in
-``__post_init__`` and a bad value raises ``ValueError`` naming the field and
-its valid range.  ``from_dict`` rejects unknown keys with the list of valid
-ones.
+``__post_init__`` (by `coalenv.validate`) and a bad value raises `ConfigError`
+(a ``ValueError``; `ConfigTypeError` for a value of the wrong kind) naming the
+field and its valid range.  ``from_dict`` rejects unknown keys with the list
+of valid ones.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError, UnknownKeyError
+import numpy as np
+
+from . import validate as v
+from .errors import ConfigError, ConfigTypeError, UnknownKeyError
+from .validate import CONFIG_SUFFIXES, read_mapping  # noqa: F401  (re-exported: coalenv.config.read_mapping)
 
 #: The paper's initial condition (section 6), car by car: [Δd_i, Δv_i, a_i].
 PAPER_X0: tuple[tuple[float, float, float], ...] = (
@@ -29,53 +32,6 @@ PAPER_X0: tuple[tuple[float, float, float], ...] = (
 )
 #: The paper's initial estimation error on every acceleration a_i [m/s^2].
 PAPER_ACCEL_ERROR = 10.0
-
-
-def _finite(name: str, value: Any) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name}: expected a real number but found {value!r}") from None
-    if not math.isfinite(v):
-        raise ConfigError(f"{name}: expected a finite number but found {value!r}")
-    return v
-
-
-def _positive(name: str, value: Any) -> float:
-    v = _finite(name, value)
-    if v <= 0:
-        raise ConfigError(f"{name}: expected a value > 0 but found {value!r}")
-    return v
-
-
-def _nonneg(name: str, value: Any) -> float:
-    v = _finite(name, value)
-    if v < 0:
-        raise ConfigError(f"{name}: expected a value >= 0 but found {value!r}")
-    return v
-
-
-def _int_at_least(name: str, value: Any, low: int) -> int:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, (int,))
-        and not (isinstance(value, float) and value.is_integer())
-    ):
-        raise ConfigError(f"{name}: expected an integer >= {low} but found {value!r}")
-    v = int(value)
-    if v < low:
-        raise ConfigError(f"{name}: expected an integer >= {low} but found {value!r}")
-    return v
-
-
-def _as_tuple(name: str, value: Any, length: int | None = None, what: str = "values") -> tuple:
-    """``value`` as a tuple (of ``length`` items), or a `ConfigError` naming ``name``."""
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
-        raise ConfigError(f"{name}: expected a sequence of {what} but found {value!r}")
-    out = tuple(value)
-    if length is not None and len(out) != length:
-        raise ConfigError(f"{name}: expected {length} {what} but found {len(out)}")
-    return out
 
 
 def check_keys(cls: type, data: Mapping[str, Any], extra: Sequence[str] = ()) -> None:
@@ -139,50 +95,49 @@ class PlatoonConfig:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        n = _int_at_least("n_cars", self.n_cars, 1)
+        n = v.integer("n_cars", self.n_cars, 1, v.MAX_CARS)
         set_(self, "n_cars", n)
         tau = self.tau
-        if isinstance(tau, (int, float)) and not isinstance(tau, bool):
-            taus = (float(tau),) * n
+        if isinstance(tau, np.ndarray) and tau.ndim == 0:
+            tau = tau.item()
+        if v.is_real(tau):
+            taus = (tau,) * n
         else:
-            if isinstance(tau, (str, bytes)) or not hasattr(tau, "__iter__"):
-                raise ConfigError(f"tau: expected a number or {n} numbers (one per car) but found {tau!r}")
+            if isinstance(tau, (str, bytes)) or v.is_bool(tau) or not hasattr(tau, "__iter__"):
+                raise ConfigTypeError(f"tau: expected a number or {n} numbers (one per car) but found {v.shown(tau)}")
             taus = tuple(tau)  # type: ignore[arg-type]
             if len(taus) != n:
                 raise ConfigError(f"tau: expected a scalar or {n} values (one per car) but found {len(taus)}")
-        taus = tuple(_positive(f"tau[{i}]", t) for i, t in enumerate(taus))
-        set_(self, "tau", taus)
-        set_(self, "headway", _nonneg("headway", self.headway))
-        set_(self, "ts", _positive("ts", self.ts))
+        set_(self, "tau", tuple(v.positive(f"tau[{i}]", t) for i, t in enumerate(taus)))
+        set_(self, "headway", v.nonneg("headway", self.headway))
+        set_(self, "ts", v.positive("ts", self.ts))
         for name in ("q_x", "r", "q_e"):
-            set_(self, name, _positive(name, getattr(self, name)))
-        set_(self, "link_cost", _nonneg("link_cost", self.link_cost))
-        set_(self, "kappa_steps", _int_at_least("kappa_steps", self.kappa_steps, 0))
-        set_(self, "period_steps", _int_at_least("period_steps", self.period_steps, 1))
+            set_(self, name, v.positive(name, getattr(self, name)))
+        set_(self, "link_cost", v.nonneg("link_cost", self.link_cost))
+        set_(self, "kappa_steps", v.integer("kappa_steps", self.kappa_steps, 0, v.MAX_KAPPA_STEPS))
+        set_(self, "period_steps", v.integer("period_steps", self.period_steps, 1, v.MAX_PERIOD_STEPS))
         set_(self, "links", _validate_links(self.links, n))
-        rows = _as_tuple("observer_p_block", self.observer_p_block, 3, "rows")
+        rows = v.items("observer_p_block", self.observer_p_block, 3, "rows")
         blk = tuple(
             tuple(
-                _finite(f"observer_p_block[{i}][{j}]", v)
-                for j, v in enumerate(_as_tuple(f"observer_p_block[{i}]", row, 3, "numbers"))
+                v.real(f"observer_p_block[{i}][{j}]", x, -v.HUGE, v.HUGE)
+                for j, x in enumerate(v.items(f"observer_p_block[{i}]", row, 3, "numbers"))
             )
             for i, row in enumerate(rows)
         )
-        import numpy as np
-
         b = np.array(blk)
-        if not np.all(np.isfinite(b)) or not np.allclose(b, b.T, rtol=0, atol=0):
+        if not np.array_equal(b, b.T):
             raise ConfigError("observer_p_block: expected a finite symmetric 3x3 matrix")
         if np.linalg.eigvalsh(b).min() <= 0:
             raise ConfigError("observer_p_block: expected a positive definite matrix")
         set_(self, "observer_p_block", blk)
-        osb = _as_tuple("omega_bound_state", self.omega_bound_state, 3, "values for [Δd, Δv, a]")
+        osb = v.items("omega_bound_state", self.omega_bound_state, 3, "values for [Δd, Δv, a]")
         set_(
             self,
             "omega_bound_state",
-            tuple(_positive(f"omega_bound_state[{i}]", v) for i, v in enumerate(osb)),
+            tuple(v.positive(f"omega_bound_state[{i}]", x) for i, x in enumerate(osb)),
         )
-        set_(self, "omega_bound_input", _positive("omega_bound_input", self.omega_bound_input))
+        set_(self, "omega_bound_input", v.positive("omega_bound_input", self.omega_bound_input))
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -210,14 +165,9 @@ class PlatoonConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PlatoonConfig:
-        check_keys(cls, data)
-        d = dict(data)
-        if "links" in d and d["links"] is not None:
-            d["links"] = tuple(tuple(p) for p in d["links"])
-        if "observer_p_block" in d:
-            d["observer_p_block"] = tuple(tuple(r) for r in d["observer_p_block"])
-        if "tau" in d and isinstance(d["tau"], list):
-            d["tau"] = tuple(d["tau"])
+        """A config from a mapping of its fields (lists for tuples); unknown keys are refused."""
+        d = v.mapping(cls.__name__, data, none_ok=False)
+        check_keys(cls, d)
         return cls(**d)
 
     @classmethod
@@ -239,17 +189,22 @@ class PlatoonConfig:
 
 def _validate_links(links: Sequence[Sequence[int]] | None, n: int) -> tuple[tuple[int, int], ...]:
     if links is None:
+        if n - 1 > v.MAX_LINKS:
+            raise ConfigError(
+                f"links: the chain of {n} cars has {n - 1} links, more than the {v.MAX_LINKS} coalenv accepts "
+                f"(2^{v.MAX_LINKS} topologies); give fewer links"
+            )
         return chain_links(n)
     out: list[tuple[int, int]] = []
     seen: set[frozenset[int]] = set()
-    for k, pair in enumerate(_as_tuple("links", links, None, "car pairs")):
-        p = _as_tuple(f"links[{k}]", pair, None, "car numbers")
+    for k, pair in enumerate(v.items("links", links, None, "car pairs")):
+        p = v.items(f"links[{k}]", pair, None, "car numbers")
         if len(p) != 2:
-            raise ConfigError(f"links[{k}]: expected a pair of car numbers but found {pair!r}")
-        i, j = (_int_at_least(f"links[{k}]", v, 1) for v in p)
-        for v in (i, j):
-            if v > n:
-                raise ConfigError(f"links[{k}]: car {v} does not exist; cars are numbered 1..{n}")
+            raise ConfigError(f"links[{k}]: expected a pair of car numbers but found {v.shown(pair)}")
+        i, j = (v.integer(f"links[{k}]", c, 1) for c in p)
+        for c in (i, j):
+            if c > n:
+                raise ConfigError(f"links[{k}]: car {c} does not exist; cars are numbered 1..{n}")
         if i == j:
             raise ConfigError(f"links[{k}]: a link from car {i} to itself is not allowed")
         key = frozenset((i, j))
@@ -257,11 +212,18 @@ def _validate_links(links: Sequence[Sequence[int]] | None, n: int) -> tuple[tupl
             raise ConfigError(f"links[{k}]: duplicate link {{{i}, {j}}}")
         seen.add(key)
         out.append((min(i, j), max(i, j)))  # a link is undirected: {2, 1} is stored as (1, 2)
+    if len(out) > v.MAX_LINKS:
+        raise ConfigError(
+            f"links: expected at most {v.MAX_LINKS} links (2^{v.MAX_LINKS} topologies) but found {len(out)}"
+        )
     return tuple(out)
 
 
 OBSERVER_METHODS = ("split", "joint")
 ANALYSIS_METHODS = ("auto", "sdp", "lyapunov")
+#: Most Clarabel iterations per solve and most design worker processes.
+MAX_SOLVER_ITERATIONS = 100_000
+MAX_PROCESSES = 1024
 
 
 @dataclass(frozen=True)
@@ -295,15 +257,14 @@ class DesignOptions:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "scale", _positive("scale", self.scale))
-        set_(self, "epsilon", _nonneg("epsilon", self.epsilon))
+        set_(self, "scale", v.positive("scale", self.scale))
+        set_(self, "epsilon", v.nonneg("epsilon", self.epsilon))
         for name in ("analysis_margin", "controller_margin", "observer_margin", "tol"):
-            set_(self, name, _positive(name, getattr(self, name)))
-        set_(self, "max_iter", _int_at_least("max_iter", self.max_iter, 1))
-        set_(self, "processes", _int_at_least("processes", self.processes, 1))
+            set_(self, name, v.positive(name, getattr(self, name)))
+        set_(self, "max_iter", v.integer("max_iter", self.max_iter, 1, MAX_SOLVER_ITERATIONS))
+        set_(self, "processes", v.integer("processes", self.processes, 1, MAX_PROCESSES))
         for name, valid in (("observer", OBSERVER_METHODS), ("analysis", ANALYSIS_METHODS)):
-            if getattr(self, name) not in valid:
-                raise ConfigError(f"{name}: expected one of {valid} but found {getattr(self, name)!r}")
+            set_(self, name, v.choice(name, getattr(self, name), valid))
 
     def solver_dict(self) -> dict[str, Any]:
         """The options that change the designed numbers (not ``processes``)."""
@@ -313,36 +274,9 @@ class DesignOptions:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> DesignOptions:
-        check_keys(cls, data)
-        return cls(**data)
-
-
-CONFIG_SUFFIXES = (".json", ".yml", ".yaml")
-
-
-def read_mapping(path: str | Path, what: str) -> dict[str, Any]:
-    p = Path(path)
-    if p.suffix not in CONFIG_SUFFIXES:
-        raise ConfigError(f"{path}: expected a file ending in one of {CONFIG_SUFFIXES}")
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
-    if p.suffix in (".yml", ".yaml"):
-        import yaml
-
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
-    else:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping of {what} fields")
-    return data
+        d = v.mapping(cls.__name__, data, none_ok=False)
+        check_keys(cls, d)
+        return cls(**d)
 
 
 #: Version of the design algorithm; bump when the LMIs or their post-processing change.

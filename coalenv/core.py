@@ -46,6 +46,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .errors import ActionError, ConfigError
 from .gains import GainTable
 from .model import observer_matrix
 from .simulation import EnvModel
@@ -109,7 +110,7 @@ def _as_rows(rows: int | np.ndarray | None, k: int) -> np.ndarray:
         return np.arange(k)
     idx = np.atleast_1d(np.asarray(rows))
     if idx.ndim != 1 or idx.dtype.kind not in "iu" or (idx.size and (idx.min() < 0 or idx.max() >= k)):
-        raise ValueError(f"rows: expected indices in [0, {k}) but found {rows!r}")
+        raise ConfigError(f"rows: expected indices in [0, {k}) but found {rows!r}")
     return idx.astype(np.int64)
 
 
@@ -147,13 +148,15 @@ class PlatoonCore:
         readout: np.ndarray | None = None,
     ) -> None:
         if isinstance(num_rows, bool) or not isinstance(num_rows, (int, np.integer)) or num_rows < 1:
-            raise ValueError(f"num_rows: expected an integer >= 1 but found {num_rows!r}")
+            raise ConfigError(f"num_rows: expected an integer >= 1 but found {num_rows!r}")
         if isinstance(horizon_steps, bool) or not isinstance(horizon_steps, (int, np.integer)) or horizon_steps < 1:
-            raise ValueError(f"horizon_steps: expected an integer >= 1 but found {horizon_steps!r}")
+            raise ConfigError(f"horizon_steps: expected an integer >= 1 but found {horizon_steps!r}")
         if integrator not in INTEGRATORS:
-            raise ValueError(f"integrator: expected one of {INTEGRATORS} but found {integrator!r}")
+            raise ConfigError(f"integrator: expected one of {INTEGRATORS} but found {integrator!r}")
         if not diverge_bound > 0:
-            raise ValueError(f"diverge_bound: expected a value > 0 but found {diverge_bound!r}")
+            raise ConfigError(f"diverge_bound: expected a value > 0 but found {diverge_bound!r}")
+        if diverge_bound != math.inf and not diverge_bound <= 1e154:  # its square must be a float
+            raise ConfigError(f"diverge_bound: expected at most 1e154 (or inf) but found {diverge_bound!r}")
         self.table = table
         self.config = cfg = table.config
         self.model = m = EnvModel.for_table(table)
@@ -176,7 +179,7 @@ class PlatoonCore:
             if readout.ndim == 2:
                 readout = np.broadcast_to(readout, (self.n_topologies, *readout.shape))
             if readout.ndim != 3 or readout.shape[:2] != (self.n_topologies, n):
-                raise ValueError(
+                raise ConfigError(
                     f"readout: expected shape ({n}, E) or ({self.n_topologies}, {n}, E) but found {readout.shape}"
                 )
         self.readout = readout
@@ -226,16 +229,16 @@ class PlatoonCore:
         if isinstance(rows, (int, np.integer)) and u0 is None and rho0 is None and topology is None and k == 0:
             # one row, the env's reset: the same checks on 1-D arrays
             if not 0 <= rows < self.num_rows:
-                raise ValueError(f"rows: expected indices in [0, {self.num_rows}) but found {rows!r}")
+                raise ConfigError(f"rows: expected indices in [0, {self.num_rows}) but found {rows!r}")
             x = np.asarray(x0, dtype=float)
             xh = np.asarray(xhat0, dtype=float)
             if x.shape != (nx,) or xh.shape != (nx,) or not (np.isfinite(x).all() and np.isfinite(xh).all()):
-                raise ValueError(f"x0, xhat0: expected finite values of shape ({nx},) but found {x.shape}, {xh.shape}")
+                raise ConfigError(f"x0, xhat0: expected finite values of shape ({nx},) but found {x.shape}, {xh.shape}")
             e = xh - x
             xi = np.concatenate([x, np.zeros(nu), e])
             norm2 = float(xi @ xi)
             if not norm2 <= self._bound2:
-                raise ValueError(
+                raise ConfigError(
                     f"reset: the initial ‖[x; u; e]‖ = {math.sqrt(norm2):.4g} exceeds "
                     f"diverge_bound = {self.diverge_bound:g}"
                 )
@@ -252,7 +255,7 @@ class PlatoonCore:
             if a.shape == (width,):
                 a = np.broadcast_to(a, (r, width))
             if a.shape != (r, width) or not np.all(np.isfinite(a)):
-                raise ValueError(
+                raise ConfigError(
                     f"{name}: expected finite values of shape ({width},) or ({r}, {width}) but found {a.shape}"
                 )
             return a
@@ -265,7 +268,7 @@ class PlatoonCore:
         bad = ~(norm2 <= self._bound2)
         if np.any(bad):
             i = int(np.flatnonzero(bad)[0])
-            raise ValueError(
+            raise ConfigError(
                 f"reset: the initial ‖[x; u; e]‖ = {math.sqrt(norm2[i]):.4g} exceeds "
                 f"diverge_bound = {self.diverge_bound:g}" + (f" (row {int(idx[i])})" if self.num_rows > 1 else "")
             )
@@ -274,11 +277,11 @@ class PlatoonCore:
         else:
             rho = np.broadcast_to(np.asarray(rho0, dtype=float), (r,))
             if not np.all(np.isfinite(rho) & (rho >= 0)):
-                raise ValueError(f"rho0: expected finite values >= 0 but found {rho0!r}")
+                raise ConfigError(f"rho0: expected finite values >= 0 but found {rho0!r}")
         top = self.n_topologies - 1 if topology is None else topology
         top = np.broadcast_to(np.asarray(top), (r,))
         if top.dtype.kind not in "iu" or np.any((top < 0) | (top >= self.n_topologies)):
-            raise ValueError(f"topology: expected link bitmasks in [0, {self.n_topologies}) but found {topology!r}")
+            raise ConfigError(f"topology: expected link bitmasks in [0, {self.n_topologies}) but found {topology!r}")
         self.xi[idx] = xi
         self.rho[idx] = rho
         self.topology[idx] = top
@@ -307,7 +310,7 @@ class PlatoonCore:
     def read(self, rows: int | np.ndarray | None = None) -> np.ndarray:
         """The readout of the current state of ``rows`` (all by default; one row given as an int: 1-D)."""
         if self.readout is None:
-            raise ValueError("read: this core was built without a readout")
+            raise ConfigError("read: this core was built without a readout")
         if isinstance(rows, (int, np.integer)):
             return self.xi[rows] @ self.readout[self.topology[rows]]
         idx = _as_rows(rows, self.num_rows)
@@ -322,7 +325,7 @@ class PlatoonCore:
         if np.any(bad):
             m = int(masks[np.flatnonzero(bad)[0]])
             why = self.table.dropped.get(m, "not a topology of this platoon")
-            raise ValueError(f"topology {m}: not certified ({why}); certified topologies: {self.table.masks}")
+            raise ActionError(f"topology {m}: not certified ({why}); certified topologies: {self.table.masks}")
 
     def advance(
         self,
@@ -346,7 +349,7 @@ class PlatoonCore:
         T = self.period_steps
         steps = T if steps is None else int(steps)
         if not 1 <= steps <= T:
-            raise ValueError(f"steps: expected an integer in [1, {T}] but found {steps!r}")
+            raise ConfigError(f"steps: expected an integer in [1, {T}] but found {steps!r}")
         xi0 = self.xi if every else self.xi[idx]
         m = self.model
         n = self.n_xi
@@ -485,7 +488,7 @@ class PlatoonCore:
                     continue
                 want = (r, steps) if width is None else (r, steps, width)
                 if np.shape(arr) != want:
-                    raise ValueError(f"disturbance.{name}: expected shape {want} but found {np.shape(arr)}")
+                    raise ConfigError(f"disturbance.{name}: expected shape {want} but found {np.shape(arr)}")
         xi = xi.copy()
         for j in range(steps):
             if record:

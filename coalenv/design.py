@@ -258,7 +258,7 @@ def observer_margin(config: PlatoonConfig, mask: int, gain_l: np.ndarray, beta: 
     for b in blocks:
         covered[np.ix_(b.rows, b.outs)] = True
     if np.any(gain_l[~covered] != 0.0):
-        raise ValueError("observer_margin: L has entries outside M_Λ (check the structure first)")
+        raise VerificationError("observer_margin: L has entries outside M_Λ (check the structure first)")
     need = []
     for b in blocks:
         if not b.has_disturbance:

@@ -31,6 +31,7 @@ from .episode import (  # noqa: F401  (re-exported: the env's options and episod
     sample_initial_state,
     step_info,
 )
+from .errors import ActionError, ConfigError, ConfigTypeError, NeedsResetError
 from .gains import GainTable, design_gains, fingerprint
 from .observation import RHO_SCALE, U_SCALE, X_SCALE, ObservationLayout
 
@@ -61,8 +62,8 @@ _INT_TYPES = (int, np.int64, np.int32, np.intp)
 
 def action_to_mask(action: Any, space: spaces.Space, weights: np.ndarray) -> int:
     """The link bitmask of an element of ``space`` (``Discrete`` or ``MultiBinary``), or ``ValueError``."""
-    if not space.contains(action):
-        raise ValueError(f"action: expected an element of {space} but found {action!r}")
+    if isinstance(action, (bool, np.bool_)) or not space.contains(action):  # True is not the action 1
+        raise ActionError(f"action: expected an element of {space} but found {action!r}")
     if isinstance(space, spaces.Discrete):
         return int(action)
     return int(np.asarray(action).astype(np.int64) @ weights)
@@ -87,7 +88,7 @@ class PlatoonEnv(gym.Env):
     ``MultiBinary(L)``, one bit per link. Every element that the space's
     ``contains`` accepts is a valid action (Python and numpy integers for
     ``Discrete``; integer, boolean or float 0/1 arrays and lists for
-    ``MultiBinary``); anything else raises ``ValueError``. A topology that the
+    ``MultiBinary``); anything else raises `ActionError` (a ``ValueError``). A topology that the
     design dropped raises too, or with ``uncertified_action="keep"`` gives way
     to the current one.
 
@@ -169,13 +170,15 @@ class PlatoonEnv(gym.Env):
     ) -> None:
         self.config = config or PlatoonConfig.paper()
         if not isinstance(self.config, PlatoonConfig):
-            raise TypeError(f"config: expected a PlatoonConfig but found {type(self.config).__name__}")
+            raise ConfigTypeError(f"config: expected a PlatoonConfig but found {type(self.config).__name__}")
+        if gain_table is not None and not isinstance(gain_table, GainTable):
+            raise ConfigTypeError(f"gain_table: expected a GainTable but found {type(gain_table).__name__}")
         self.options = opts = make_options(options, kwargs)
         from .switching import resolve_method
 
         resolve_method(opts.worst_case, self.config.n_x)  # box beyond N = 6: an error that says why
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode: expected one of {self.metadata['render_modes']} but found {render_mode!r}")
+            raise ConfigError(f"render_mode: expected one of {self.metadata['render_modes']} but found {render_mode!r}")
         table = gain_table if gain_table is not None else design_gains(self.config)
         if gain_table is not None and gain_table.fingerprint != fingerprint(self.config, table.options):
             raise ValueError("gain_table: made for another config (fingerprints differ)")
@@ -225,7 +228,7 @@ class PlatoonEnv(gym.Env):
         if self._valid[mask]:
             return mask, None
         if self.options.uncertified_action != "keep":
-            raise ValueError(
+            raise ActionError(
                 f"action: topology {mask} was dropped by the design ({self.gain_table.dropped.get(mask, '?')}); "
                 f"certified topologies: {self.gain_table.masks}; uncertified_action='keep' applies the "
                 "current topology instead"
@@ -270,7 +273,7 @@ class PlatoonEnv(gym.Env):
 
     def step(self, action: Any):
         if self._done:
-            raise RuntimeError("step() called after the episode ended; call reset() first")
+            raise NeedsResetError("step() called after the episode ended; call reset() first")
         mask, requested = self._applied(self.topology_of(action))
         c = self.core
         cert = None

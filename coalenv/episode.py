@@ -10,14 +10,17 @@ map these onto their own APIs; the simulation itself is `coalenv.core`.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
-from .config import PAPER_ACCEL_ERROR, PAPER_X0, ConfigError, PlatoonConfig, check_keys
+from . import validate as v
+from .config import PAPER_ACCEL_ERROR, PAPER_X0, PlatoonConfig, check_keys
 from .core import Disturbance, PlatoonCore
+from .errors import ConfigError, ConfigTypeError, UnknownKeyError
 from .gains import GainTable
 from .observation import RHO_SCALE, U_SCALE, X_SCALE, ObservationLayout
 
@@ -25,6 +28,11 @@ LEADER_PROFILES = ("none", "brake", "sine", "random")
 ACTION_FORMATS = ("discrete", "multibinary")
 OBSERVE = ("estimate", "true")
 INITIAL = ("random", "paper")
+
+#: Keys of ``reset(options=...)``.
+RESET_KEYS = ("initial_state", "initial_estimate")
+#: Largest ``diverge_penalty`` (see `coalenv.validate.MAX_DIVERGE_BOUND`).
+MAX_DIVERGE_PENALTY = 1e100
 
 #: Per-car half-widths of the default initial box: the largest |x| of the paper's cars.
 INIT_HALF_WIDTHS = (5.0, 4.5, 4.5)
@@ -76,27 +84,30 @@ class EnvOptions:
     ``"ellipsoid"`` (exact and tighter) or ``"auto"`` (box up to N = 6)."""
 
     def __post_init__(self) -> None:
-        def choice(name: str, valid: tuple[str, ...]) -> None:
-            if getattr(self, name) not in valid:
-                raise ConfigError(f"{name}: expected one of {valid} but found {getattr(self, name)!r}")
-
-        choice("action_format", ACTION_FORMATS)
-        choice("observe", OBSERVE)
-        choice("initial", INITIAL)
-        choice("leader", LEADER_PROFILES)
-        choice("integrator", ("auto", "steps"))
         from .switching import WORST_CASE_METHODS
 
-        choice("worst_case", WORST_CASE_METHODS)
-        choice("uncertified_action", ("error", "keep"))
-        for name in ("horizon_s", "reward_scale", "leader_period_s", "diverge_bound", "diverge_penalty"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"{name}: expected a finite value > 0 but found {v!r}")
+        set_ = object.__setattr__
+        for name, valid in (
+            ("action_format", ACTION_FORMATS),
+            ("observe", OBSERVE),
+            ("initial", INITIAL),
+            ("leader", LEADER_PROFILES),
+            ("integrator", ("auto", "steps")),
+            ("worst_case", WORST_CASE_METHODS),
+            ("uncertified_action", ("error", "keep")),
+        ):
+            set_(self, name, v.choice(name, getattr(self, name), valid))
+        for name, high in (
+            ("horizon_s", v.HUGE),
+            ("reward_scale", v.HUGE),
+            ("leader_period_s", v.HUGE),
+            ("diverge_bound", v.MAX_DIVERGE_BOUND),
+            ("diverge_penalty", MAX_DIVERGE_PENALTY),
+        ):
+            set_(self, name, v.positive(name, getattr(self, name), high, noun="finite value"))
         for name in ("init_scale", "accel_error", "leader_amplitude", "process_noise", "measurement_noise"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ConfigError(f"{name}: expected a finite value >= 0 but found {v!r}")
+            set_(self, name, v.nonneg(name, getattr(self, name), noun="finite value"))
+        set_(self, "info_certificate", v.flag("info_certificate", self.info_certificate))
 
     @property
     def disturbed(self) -> bool:
@@ -104,7 +115,13 @@ class EnvOptions:
 
 
 def make_options(options: EnvOptions | dict | None, kwargs: dict) -> EnvOptions:
+    """The env's `EnvOptions` from ``options`` (an `EnvOptions`, a mapping of its fields or None)
+    updated by the keyword arguments; unknown keys and bad values are refused by name."""
     if not isinstance(options, EnvOptions):
+        if options is not None and not isinstance(options, Mapping):
+            raise ConfigTypeError(
+                f"options: expected an EnvOptions or a mapping of its fields but found {v.shown(options)}"
+            )
         check_keys(EnvOptions, options or {})
     base = options if isinstance(options, EnvOptions) else EnvOptions(**(options or {}))
     if kwargs:
@@ -172,26 +189,19 @@ def check_reset_options(options: dict | None, config: PlatoonConfig) -> tuple[np
     """Validated ``(x0, xhat0)`` from ``reset(options=...)``, or None to sample."""
     if not options:
         return None
-    unknown = sorted(set(options) - {"initial_state", "initial_estimate"})
+    options = v.mapping("reset options", options)
+    unknown = v.unknown_keys(options, RESET_KEYS)
     if unknown:
-        raise ValueError(f"reset options: unknown key(s) {unknown}; valid: ['initial_state', 'initial_estimate']")
+        raise UnknownKeyError(f"reset options: unknown key(s) {unknown}; valid: {list(RESET_KEYS)}")
     if "initial_state" not in options:
-        raise ValueError("reset options: 'initial_estimate' needs 'initial_state' too")
-    out = []
-    for key in ("initial_state", "initial_estimate"):
-        if key not in options:
-            out.append(out[0].copy())
-            continue
-        try:
-            arr = np.array(options[key], dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"{key}: expected {config.n_x} numbers but found {options[key]!r}") from None
-        if arr.shape != (config.n_x,):
-            raise ValueError(f"{key}: expected shape ({config.n_x},) but found {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"{key}: expected finite values but found {arr}")
-        out.append(arr)
-    return out[0], out[1]
+        raise ConfigError("reset options: 'initial_estimate' needs 'initial_state' too")
+    x0 = v.real_array("initial_state", options["initial_state"], (config.n_x,))
+    xhat0 = (
+        v.real_array("initial_estimate", options["initial_estimate"], (config.n_x,))
+        if "initial_estimate" in options
+        else x0.copy()
+    )
+    return x0, xhat0
 
 
 def observation_box(
@@ -223,7 +233,7 @@ def paper_initial_condition(config: PlatoonConfig | None = None) -> tuple[np.nda
     """``(x0, xhat0)``: the paper's state and the 10 m/s² error on every ``a_i``."""
     config = config or PlatoonConfig.paper()
     if config.n_cars != 4:
-        raise ValueError(f"the paper's initial condition is for N = 4 but found N = {config.n_cars}")
+        raise ConfigError(f"n_cars: the paper's initial condition is for N = 4 but found N = {config.n_cars}")
     x0 = np.array(PAPER_X0, dtype=float).reshape(-1)
     e0 = np.zeros(12)
     e0[2::3] = PAPER_ACCEL_ERROR
@@ -232,7 +242,13 @@ def paper_initial_condition(config: PlatoonConfig | None = None) -> tuple[np.nda
 
 def horizon_steps_of(config: PlatoonConfig, opts: EnvOptions) -> int:
     """The episode's horizon in plant steps (it ends at the first decision at or after it)."""
-    return int(math.ceil(round(opts.horizon_s / config.ts, 9)))
+    steps = opts.horizon_s / config.ts
+    if not steps <= v.MAX_HORIZON_STEPS:
+        raise ConfigError(
+            f"horizon_s: expected at most {v.MAX_HORIZON_STEPS:.0e} plant steps of ts = {config.ts:g} s "
+            f"({v.MAX_HORIZON_STEPS * config.ts:g} s) but found {opts.horizon_s!r}"
+        )
+    return int(math.ceil(round(steps, 9)))
 
 
 def make_core(table: GainTable, opts: EnvOptions, num_rows: int = 1, readout: np.ndarray | None = None) -> PlatoonCore:

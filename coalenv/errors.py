@@ -4,9 +4,10 @@
 input, an unusable file, or a run that cannot go on. Each subclass also
 derives from the builtin exception that Python's conventions expect there
 (`ValueError` for a bad value, `TypeError` for an unknown keyword or a wrong
-type, `FileExistsError` for a folder that is taken), so ``except ValueError``
-keeps working. The command-line tools print these as one line and exit with
-status 2; any other exception is a bug and is shown with its traceback.
+type, `KeyError` for a lookup, `FileExistsError` for a folder that is taken,
+`ImportError` for a missing extra), so ``except ValueError`` keeps working.
+The command-line tools print these as one line and exit with status 2; any
+other exception is a bug and is shown with its traceback.
 """
 
 from __future__ import annotations
@@ -30,6 +31,32 @@ class UnknownKeyError(ConfigError, TypeError):
 
 class ConfigTypeError(ConfigError, TypeError):
     """A configuration value of the wrong type (a bool where a number is expected, ...)."""
+
+
+class ActionError(CoalenvError, ValueError):
+    """An action an env cannot take: outside its action space, a dropped topology, a missing or unknown agent."""
+
+
+class NeedsResetError(CoalenvError, RuntimeError):
+    """``step()`` called before ``reset()`` or after the episode (or a sub-env's episode) ended."""
+
+
+class UnknownNameError(CoalenvError, KeyError):
+    """A topology or agent that does not exist, looked up by key (a `KeyError`, as a mapping raises).
+
+    Printed without the quotes that `KeyError` adds, like the other errors.
+    """
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+class MissingFileError(CoalenvError, FileNotFoundError):
+    """A file or folder the user named does not exist (a model, a run folder's ``args.yml``)."""
+
+
+class MissingExtraError(CoalenvError, ImportError):
+    """An optional dependency is not installed; the message says which extra to install."""
 
 
 class DesignError(CoalenvError, RuntimeError):
@@ -57,14 +84,19 @@ class CheckpointError(CoalenvError, RuntimeError):
 
 
 __all__ = [
+    "ActionError",
     "CheckpointError",
     "CoalenvError",
     "ConfigError",
     "ConfigTypeError",
     "DesignError",
     "GainTableError",
+    "MissingExtraError",
+    "MissingFileError",
+    "NeedsResetError",
     "RunFolderError",
     "SweepError",
     "UnknownKeyError",
+    "UnknownNameError",
     "VerificationError",
 ]

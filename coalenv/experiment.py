@@ -10,6 +10,7 @@ that really occurred (docs/choices.md).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -18,10 +19,12 @@ import numpy as np
 from .config import PlatoonConfig
 from .core import PlatoonCore
 from .episode import paper_initial_condition
+from .errors import ConfigError, GainTableError
 from .gains import GainTable
 from .model import observer_matrix
 from .switching import SwitchingRule
 from .topology import check_mask, n_links_on, n_topologies
+from .validate import MAX_HORIZON_STEPS, is_real
 
 #: The paper's table (section 6) and the settling time it reports.
 PAPER_RESULTS = {
@@ -78,18 +81,18 @@ def _initial_state(cfg: PlatoonConfig, x0, xhat0, u0, rho0, initial_topology):
     u = np.zeros(cfg.n_u) if u0 is None else np.array(u0, dtype=float)
     for name, v, n in (("x0", x, cfg.n_x), ("xhat0", xhat, cfg.n_x), ("u0", u, cfg.n_u)):
         if v.shape != (n,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"{name}: expected a finite array of shape ({n},) but found {v.shape}")
+            raise ConfigError(f"{name}: expected a finite array of shape ({n},) but found {v.shape}")
     e0 = xhat - x
     rho = float(e0 @ observer_matrix(cfg) @ e0) if rho0 is None else float(rho0)
     if not (np.isfinite(rho) and rho >= 0):
-        raise ValueError(f"rho0: expected a finite value >= 0 but found {rho0!r}")
+        raise ConfigError(f"rho0: expected a finite value >= 0 but found {rho0!r}")
     top = n_topologies(cfg) - 1 if initial_topology is None else check_mask(initial_topology, cfg)
     return x, xhat, u, rho, top
 
 
 def _positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name}: expected an integer >= 1 but found {value!r}")
+        raise ConfigError(f"{name}: expected an integer >= 1 but found {value!r}")
     return int(value)
 
 
@@ -220,7 +223,7 @@ def lmi_chooser(table: GainTable, rho_mode: str = "active", worst_case: str = "a
     picks the box or the ellipsoid maximum (`coalenv.switching`).
     """
     if rho_mode not in RHO_MODES:
-        raise ValueError(f"rho_mode: expected one of {RHO_MODES} but found {rho_mode!r}")
+        raise ConfigError(f"rho_mode: expected one of {RHO_MODES} but found {rho_mode!r}")
     rule = SwitchingRule(table, worst_case)
     if rho_mode == "active":
 
@@ -250,14 +253,17 @@ def reproduce(
     """Run the three schemes of the paper from its initial condition (``worst_case``: see `lmi_chooser`)."""
     cfg = table.config
     x0, xhat0 = paper_initial_condition(cfg)
-    h = float(horizon_s)
-    if not (np.isfinite(h) and h >= cfg.ts):
-        raise ValueError(f"horizon: expected a finite value >= Ts = {cfg.ts:g} s but found {horizon_s!r}")
+    h = float(horizon_s) if is_real(horizon_s) else math.nan  # a number, not a bool or a string
+    if not (np.isfinite(h) and h >= cfg.ts and h / cfg.ts <= MAX_HORIZON_STEPS):
+        raise ConfigError(
+            f"horizon: expected a finite value >= Ts = {cfg.ts:g} s and at most {MAX_HORIZON_STEPS:.0e} Ts "
+            f"but found {horizon_s!r}"
+        )
     steps = int(round(h / cfg.ts))
     full = n_topologies(cfg) - 1
     for scheme, mask in (("centralized", full), ("decentralized", 0)):
         if mask not in table:
-            raise ValueError(
+            raise GainTableError(
                 f"the {scheme} scheme needs topology {mask}, which the design dropped: "
                 f"{table.dropped.get(mask, 'not designed')}"
             )

@@ -23,7 +23,7 @@ import numpy as np
 
 from .config import DESIGN_FIELDS, DESIGN_VERSION, DesignOptions, PlatoonConfig
 from .design import TopologyGains, design_all, verify_topology
-from .errors import DesignError, GainTableError, VerificationError
+from .errors import DesignError, GainTableError, UnknownNameError, VerificationError
 from .topology import n_links_on, n_topologies, paper_name
 
 FORMAT_VERSION = 1
@@ -73,8 +73,8 @@ class GainTable:
             return self.gains[int(mask)]
         except KeyError:
             if int(mask) in self.dropped:
-                raise KeyError(f"topology {mask} was dropped: {self.dropped[int(mask)]}") from None
-            raise KeyError(f"topology {mask} is not in this table (valid: {list(self.gains)})") from None
+                raise UnknownNameError(f"topology {mask} was dropped: {self.dropped[int(mask)]}") from None
+            raise UnknownNameError(f"topology {mask} is not in this table (valid: {list(self.gains)})") from None
 
     def __contains__(self, mask: object) -> bool:
         return mask in self.gains
@@ -135,6 +135,8 @@ class GainTable:
         try:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(bytes(z["meta"]).decode())
+                if not isinstance(meta, dict):
+                    raise GainTableError(f"{path}: corrupt gain table (its meta is a {type(meta).__name__})")
                 if meta.get("format_version") != FORMAT_VERSION:
                     raise GainTableError(
                         f"{path}: expected format version {FORMAT_VERSION} but found {meta.get('format_version')}"
@@ -163,7 +165,7 @@ class GainTable:
             raise
         except FileNotFoundError:
             raise GainTableError(f"{path}: no such gain-table file") from None
-        except (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as exc:
+        except (OSError, EOFError, KeyError, ValueError, TypeError, AttributeError, zipfile.BadZipFile) as exc:
             why = str(exc)
             if "pickle" in why:  # numpy's advice to unpickle does not apply: never done here
                 why = "not a numpy .npz archive"

@@ -219,7 +219,13 @@ class Problem:
             setattr(settings, key, val)
         t0 = time.perf_counter()
         solver = clarabel.DefaultSolver(sp.csc_matrix((nv, nv)), q, a_mat, b, cones, settings)
-        sol = solver.solve()
+        try:
+            sol = solver.solve()
+        except BaseException as exc:  # Clarabel's Rust panics reach Python as pyo3's PanicException
+            if type(exc).__name__ != "PanicException":
+                raise
+            why = " ".join(str(exc).split())
+            return SolveResult(f"SolverPanic ({why})", np.full(nv, np.nan), time.perf_counter() - t0, 0)
         elapsed = time.perf_counter() - t0
         status = str(sol.status)
         x = np.array(sol.x, dtype=float)

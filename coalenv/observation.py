@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import PlatoonConfig
+from .errors import ConfigError
 
 X_SCALE = 2.0**-2
 U_SCALE = 2.0**-3
@@ -76,11 +77,11 @@ class ObservationLayout:
         x: np.ndarray | None = None,
     ) -> np.ndarray:
         if not (np.isfinite(rho) and rho >= 0):
-            raise ValueError(f"rho: expected a finite value >= 0 but found {rho!r}")
+            raise ConfigError(f"rho: expected a finite value >= 0 but found {rho!r}")
         nx, nu = 3 * self.n_cars, self.n_cars
         for name, v, n in (("xhat", xhat, nx), ("u", u, nu)) + ((("x", x, nx),) if x is not None else ()):
             if np.shape(v) != (n,):
-                raise ValueError(f"{name}: expected shape ({n},) for N = {self.n_cars} but found {np.shape(v)}")
+                raise ConfigError(f"{name}: expected shape ({n},) for N = {self.n_cars} but found {np.shape(v)}")
         s = self.slices
         obs = np.zeros(self.size)
         obs[s["xhat"]] = np.asarray(xhat) * X_SCALE
@@ -91,7 +92,7 @@ class ObservationLayout:
         obs[s["time"]] = k / self.horizon_steps
         if self.privileged:
             if x is None:
-                raise ValueError("a privileged layout needs the true state x")
+                raise ConfigError("a privileged layout needs the true state x")
             obs[s["x"]] = np.asarray(x) * X_SCALE
         return obs
 
@@ -99,7 +100,7 @@ class ObservationLayout:
         """Unscaled fields; works on one ``(size,)`` or a batch ``(n, size)``."""
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape[-1] != self.size:
-            raise ValueError(f"observation: expected last dimension {self.size} but found shape {obs.shape}")
+            raise ConfigError(f"observation: expected last dimension {self.size} but found shape {obs.shape}")
         s = self.slices
         bits = np.rint(obs[..., s["topology"]]).astype(np.int64)
         weights = 1 << np.arange(self.n_links, dtype=np.int64)

@@ -19,6 +19,7 @@ from pettingzoo import ParallelEnv
 from .config import PlatoonConfig
 from .env import PlatoonEnv
 from .episode import (
+    RESET_KEYS,
     EnvOptions,
     certificate_bounds,
     check_reset_options,
@@ -27,8 +28,10 @@ from .episode import (
     sample_initial_state,
     step_info,
 )
+from .errors import ActionError, ConfigError, NeedsResetError, UnknownNameError
 from .gains import GainTable
 from .observation import RHO_SCALE, U_SCALE, X_SCALE
+from .validate import choice, mapping, shown
 
 LINK_RULES = ("both", "either")
 REWARDS = ("team", "local")
@@ -95,15 +98,13 @@ class PlatoonParallelEnv(ParallelEnv):
         render_mode: str | None = None,
         **kwargs: Any,
     ) -> None:
-        if link_rule not in LINK_RULES:
-            raise ValueError(f"link_rule: expected one of {LINK_RULES} but found {link_rule!r}")
-        if reward not in REWARDS:
-            raise ValueError(f"reward: expected one of {REWARDS} but found {reward!r}")
+        link_rule = choice("link_rule", link_rule, LINK_RULES)
+        reward = choice("reward", reward, REWARDS)
         kwargs["action_format"] = "discrete"
         # the single-agent env gives the validated options, the global observation and its space
         self._global = PlatoonEnv(config=config, options=options, gain_table=gain_table, **kwargs)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode: expected one of {self.metadata['render_modes']} but found {render_mode!r}")
+            raise ConfigError(f"render_mode: expected one of {self.metadata['render_modes']} but found {render_mode!r}")
         self.render_mode = render_mode
         g = self._global
         self.config = cfg = g.config
@@ -157,7 +158,7 @@ class PlatoonParallelEnv(ParallelEnv):
 
     def _agent(self, agent: str) -> str:
         if agent not in self.observation_spaces:
-            raise KeyError(f"agent: expected one of {self.possible_agents} but found {agent!r}")
+            raise UnknownNameError(f"agent: expected one of {self.possible_agents} but found {agent!r}")
         return agent
 
     def _build_observation_maps(self) -> None:
@@ -224,10 +225,14 @@ class PlatoonParallelEnv(ParallelEnv):
         try:
             rows = [actions[a] for a in self.possible_agents]
         except KeyError as exc:
-            raise ValueError(f"actions: missing an action for {exc.args[0]}") from None
+            raise ActionError(f"actions: missing an action for {exc.args[0]}") from None
+        except (TypeError, IndexError):  # not a mapping (None, a list, an array)
+            raise ActionError(
+                f"actions: expected a dict of one action per agent {self.possible_agents} but found {shown(actions)}"
+            ) from None
         if len(actions) != len(rows):
-            extra = sorted(set(actions) - set(self.possible_agents))
-            raise ValueError(f"actions: unknown agent(s) {extra}; agents are {self.possible_agents}")
+            extra = sorted(set(actions) - set(self.possible_agents), key=str)
+            raise ActionError(f"actions: unknown agent(s) {extra}; agents are {self.possible_agents}")
         d = self.max_degree
         r = []
         ok = True
@@ -240,7 +245,7 @@ class PlatoonParallelEnv(ParallelEnv):
         if not ok:
             for agent, row in zip(self.possible_agents, rows):
                 if not self.action_spaces[agent].contains(row):
-                    raise ValueError(
+                    raise ActionError(
                         f"actions[{agent!r}]: expected an element of {self.action_spaces[agent]} but found {row!r}"
                     )
             r = [np.asarray(row).astype(int).tolist() for row in rows]
@@ -259,8 +264,9 @@ class PlatoonParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self.np_random = np.random.default_rng(seed)
+        options = mapping("reset options", options)
         if options:
-            known = {"initial_state", "initial_estimate"}
+            known = set(RESET_KEYS)
             unknown = sorted(set(options) - known)
             if unknown:
                 # PettingZoo's API test passes arbitrary options; warn rather than fail
@@ -294,13 +300,13 @@ class PlatoonParallelEnv(ParallelEnv):
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
-            raise RuntimeError("step() called after the episode ended; call reset() first")
+            raise NeedsResetError("step() called after the episode ended; call reset() first")
         mask = self.topology_of(actions)
         c = self.core
         requested = None
         if not self._valid[mask]:
             if self.options.uncertified_action != "keep":
-                raise ValueError(
+                raise ActionError(
                     f"actions: topology {mask} was dropped by the design ({self.gain_table.dropped.get(mask, '?')}); "
                     "uncertified_action='keep' applies the current topology instead"
                 )

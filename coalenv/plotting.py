@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import MissingExtraError
 from .experiment import Trajectory
 from .topology import n_topologies, paper_name
 
@@ -23,7 +24,9 @@ def pyplot_module():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise ImportError("plots need matplotlib: pip install 'coalenv[plot]' (or pip install matplotlib)") from None
+        raise MissingExtraError(
+            "plots need matplotlib: pip install 'coalenv[plot]' (or pip install matplotlib)"
+        ) from None
     return plt
 
 

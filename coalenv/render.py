@@ -6,6 +6,7 @@ import weakref
 
 import numpy as np
 
+from .errors import MissingExtraError
 from .topology import paper_name
 
 #: The figure of every env that rendered (dropped with the env).
@@ -21,7 +22,7 @@ def _pyplot(human: bool):
             matplotlib.use("Agg", force=False)
         import matplotlib.pyplot as plt
     except ImportError:
-        raise ImportError("rendering needs matplotlib: pip install 'coalenv[plot]'") from None
+        raise MissingExtraError("rendering needs matplotlib: pip install 'coalenv[plot]'") from None
     return plt
 
 

@@ -15,6 +15,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from .errors import ConfigTypeError
+
 
 class CertificateShield(gym.Wrapper):
     """Wrap a `PlatoonEnv`; unsafe topologies are replaced by the current one.
@@ -28,7 +30,7 @@ class CertificateShield(gym.Wrapper):
         super().__init__(env)
         base = env.unwrapped
         if not hasattr(base, "certificate_bounds"):
-            raise TypeError("CertificateShield: expected a coalenv PlatoonEnv")
+            raise ConfigTypeError("env: CertificateShield expects a coalenv PlatoonEnv")
 
     def safe_topologies(self) -> np.ndarray:
         """Masks that keep the certificate at the current decision (always includes the current one)."""

@@ -35,6 +35,7 @@ import itertools
 
 import numpy as np
 
+from .errors import ConfigError
 from .gains import GainTable
 from .model import observer_matrix
 from .topology import n_links_on
@@ -53,18 +54,18 @@ _SECULAR_STEP_TOL = 1e-12
 def _check_rho(rho: float | np.ndarray) -> np.ndarray:
     r = np.asarray(rho, dtype=float)
     if not np.all(np.isfinite(r)) or np.any(r < 0):
-        raise ValueError(f"rho: expected finite values >= 0 but found {rho!r}")
+        raise ConfigError(f"rho: expected finite values >= 0 but found {rho!r}")
     return r
 
 
 def resolve_method(method: str, n_x: int) -> str:
     """``"box"`` or ``"ellipsoid"`` for ``method`` at state dimension ``n_x``; errors name the fix."""
     if method not in WORST_CASE_METHODS:
-        raise ValueError(f"worst_case: expected one of {WORST_CASE_METHODS} but found {method!r}")
+        raise ConfigError(f"worst_case: expected one of {WORST_CASE_METHODS} but found {method!r}")
     if method == "auto":
         return "box" if n_x <= MAX_BOX_STATES else "ellipsoid"
     if method == "box" and n_x > MAX_BOX_STATES:
-        raise ValueError(
+        raise ConfigError(
             f"worst_case='box': the box has 2^{n_x} vertices; the exact enumeration accepts at most "
             f"{MAX_BOX_STATES} states (N <= 6) but found {n_x} (N = {n_x // 3}); "
             "use worst_case='ellipsoid' (the exact maximum over the ellipsoid, a tighter bound)"
@@ -163,12 +164,19 @@ class SwitchingRule:
         r = _check_rho(rho)
         k = len(self.masks)
         if r.shape not in ((), (k,)):
-            raise ValueError(f"rho: expected a scalar or one value per topology, shape ({k},), but found {r.shape}")
+            raise ConfigError(f"rho: expected a scalar or one value per topology, shape ({k},), but found {r.shape}")
         r = np.broadcast_to(r, (k,))
         w = np.concatenate([xhat, u])
         c = np.einsum("i,kij,j->k", w, self._p11, w)
         b = np.sqrt(r)[:, None] * (self._g @ w)  # (K, nx)
         mu = r[:, None] * self._mu  # (K, nx), descending
+        # Solve in units of a power of two near max(μ_max, max|b_i|): b² and d³ below would overflow
+        # beyond ‖b‖ ~ 1e100; scaling by a power of two is exact, so every quantity is the unscaled
+        # one times that power (the same bits where the unscaled one was finite).
+        big = np.maximum(mu[:, 0], np.abs(b).max(axis=1))
+        unit = np.ldexp(1.0, np.frexp(np.where(big > 0.0, big, 1.0))[1])
+        b = b / unit[:, None]
+        mu = mu / unit[:, None]
         b2 = b * b
         scale = np.maximum(mu[:, 0], np.sqrt(b2.sum(axis=1)))
         live = scale > 0.0  # ρ = 0 or a zero certificate: the maximum is c
@@ -188,14 +196,14 @@ class SwitchingRule:
                 break
             t = t_new
         d = t[:, None] - mu
-        upper = c + t + (b2 / d).sum(axis=1)
+        upper = c + unit * t + unit * (b2 / d).sum(axis=1)
         y = b / d
         ny = np.linalg.norm(y, axis=1)
         y = y / np.where(ny > 1.0, ny, 1.0)[:, None]  # feasible point
         # (near-)hard case: ‖y‖ < 1 at t ≈ μ_max; the rest of the ball goes along the top eigenvector
         rest = np.sqrt(np.maximum(0.0, 1.0 - (y * y).sum(axis=1)))
         y[:, 0] += np.where(b[:, 0] >= 0.0, 1.0, -1.0) * rest
-        lower = c + 2.0 * (b * y).sum(axis=1) + (mu * y * y).sum(axis=1)
+        lower = c + unit * (2.0 * (b * y).sum(axis=1)) + unit * (mu * y * y).sum(axis=1)
         upper = np.where(live, upper, c)
         lower = np.where(live, lower, c)
         # at convergence both agree to round-off; never report less than a point actually reached

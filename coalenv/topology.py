@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .config import PlatoonConfig
+from .errors import ConfigError
 
 #: The paper's names for N = 4 on the chain (Table 1): name -> link bitmask.
 PAPER_NAMES: dict[str, int] = {
@@ -44,7 +45,7 @@ def n_links_on(mask: int) -> int:
 def check_mask(mask: int, config: PlatoonConfig) -> int:
     n = n_topologies(config)
     if isinstance(mask, bool) or not isinstance(mask, (int, np.integer)) or not 0 <= mask < n:
-        raise ValueError(f"topology: expected a link bitmask in [0, {n}) but found {mask!r}")
+        raise ConfigError(f"topology: expected a link bitmask in [0, {n}) but found {mask!r}")
     return int(mask)
 
 

@@ -31,6 +31,7 @@ from gymnasium.vector.utils import batch_space
 from .config import PlatoonConfig
 from .env import PlatoonEnv, observation_readout
 from .episode import (
+    RESET_KEYS,
     EnvOptions,
     check_reset_options,
     disturbance_for,
@@ -39,8 +40,10 @@ from .episode import (
     make_core,
     sample_initial_state,
 )
+from .errors import ActionError, ConfigError, ConfigTypeError, NeedsResetError
 from .gains import GainTable
 from .observation import RHO_SCALE
+from .validate import is_integer, items, mapping, real_array, shown
 
 
 def _autoreset_mode(value: Any) -> AutoresetMode:
@@ -50,7 +53,20 @@ def _autoreset_mode(value: Any) -> AutoresetMode:
         if value in (mode.value, mode.name, mode.name.lower()):
             return mode
     valid = [m.name for m in AutoresetMode]
-    raise ValueError(f"autoreset_mode: expected an AutoresetMode or one of {valid} but found {value!r}")
+    raise ConfigError(f"autoreset_mode: expected an AutoresetMode or one of {valid} but found {value!r}")
+
+
+def _reset_mask(value: Any, k: int) -> np.ndarray:
+    """``reset_mask``: ``k`` bools (or 0/1 integers); strings and other numbers are refused."""
+    arr = np.asarray(value)
+    if arr.dtype.kind == "i" or arr.dtype.kind == "u":
+        if not np.all((arr == 0) | (arr == 1)):
+            raise ConfigError(f"reset_mask: expected bools (or 0/1) but found {shown(value)}")
+    elif arr.dtype.kind != "b":
+        raise ConfigTypeError(f"reset_mask: expected bools but found {shown(value)}")
+    if arr.shape != (k,):
+        raise ConfigError(f"reset_mask: expected shape ({k},) but found {arr.shape}")
+    return arr.astype(bool)
 
 
 class PlatoonVectorEnv(VectorEnv):
@@ -75,10 +91,10 @@ class PlatoonVectorEnv(VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         **kwargs: Any,
     ) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs: expected an integer >= 1 but found {num_envs!r}")
+        if not is_integer(num_envs) or num_envs < 1:
+            raise ConfigError(f"num_envs: expected an integer >= 1 but found {num_envs!r}")
         if render_mode is not None:
-            raise ValueError(
+            raise ConfigError(
                 f"render_mode: the vector env does not render but found {render_mode!r}; "
                 "render a single env (gym.make('coalenv/Platoon-v0', render_mode=...)) instead"
             )
@@ -87,7 +103,7 @@ class PlatoonVectorEnv(VectorEnv):
         # one single env gives the validated options, the spaces and the observation layout
         single = PlatoonEnv(config=config, options=options, gain_table=gain_table, **kwargs)
         if single.options.info_certificate:
-            raise ValueError("info_certificate: not supported by the vector env; use single envs for it")
+            raise ConfigError("info_certificate: not supported by the vector env; use single envs for it")
         self.num_envs = K = int(num_envs)
         self.config = cfg = single.config
         self.options = single.options
@@ -149,7 +165,7 @@ class PlatoonVectorEnv(VectorEnv):
             ok = a.shape == (self.num_envs, self.config.n_links) and bool(np.all((a == 0) | (a == 1)))
             masks = a.astype(np.int64) @ self._weights if ok else None
         if not ok:
-            raise ValueError(f"actions: expected an element of {self.action_space} but found {actions!r}")
+            raise ActionError(f"actions: expected an element of {self.action_space} but found {actions!r}")
         return masks
 
     def _infos(self, costs: tuple[np.ndarray, ...], diverged: np.ndarray) -> dict[str, Any]:
@@ -179,17 +195,13 @@ class PlatoonVectorEnv(VectorEnv):
         K = self.num_envs
         if seed is None:
             seeds = [None] * K
-        elif isinstance(seed, (int, np.integer)):
+        elif is_integer(seed):
             seeds = [int(seed) + i for i in range(K)]
         else:
-            seeds = list(seed)
-            if len(seeds) != K:
-                raise ValueError(f"seed: expected {K} seeds but found {len(seeds)}")
-        options = dict(options or {})
+            seeds = list(items("seed", seed, K, "seeds"))
+        options = mapping("reset options", options)
         reset_mask = options.pop("reset_mask", None)
-        which = np.ones(K, dtype=bool) if reset_mask is None else np.asarray(reset_mask, dtype=bool)
-        if which.shape != (K,):
-            raise ValueError(f"reset_mask: expected shape ({K},) but found {which.shape}")
+        which = np.ones(K, dtype=bool) if reset_mask is None else _reset_mask(reset_mask, K)
         given = self._given_states(options)
         idx = np.flatnonzero(which)
         for i in idx:
@@ -205,25 +217,32 @@ class PlatoonVectorEnv(VectorEnv):
         """Per-env ``(x0, xhat0)`` from options with arrays of shape ``(3N,)`` or ``(K, 3N)``."""
         if not options:
             return None
+        K, nx = self.num_envs, self.config.n_x
+        batched = {}
+        for key, val in options.items():
+            if key not in RESET_KEYS:
+                continue  # check_reset_options names it
+            arr = real_array(key, val)
+            if arr.shape not in ((nx,), (K, nx)):
+                raise ConfigError(f"{key}: expected shape ({nx},) or ({K}, {nx}) but found {arr.shape}")
+            batched[key] = arr
         rows = []
-        for i in range(self.num_envs):
-            opt_i = {}
-            for key, val in options.items():
-                arr = np.asarray(val, dtype=object)
-                opt_i[key] = val[i] if arr.ndim == 2 else val
+        for i in range(K):
+            opt_i = {key: val for key, val in options.items() if key not in batched}
+            opt_i.update({key: arr[i] if arr.ndim == 2 else arr for key, arr in batched.items()})
             rows.append(check_reset_options(opt_i, self.config))
         return np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
 
     def step(self, actions: Any):
         if not self._started:
-            raise RuntimeError("step() called before reset()")
+            raise NeedsResetError("step() called before reset()")
         masks = self._masks(actions)
         K = self.num_envs
         c = self.core
         opts = self.options
         pending = self._autoreset
         if self.autoreset_mode == AutoresetMode.DISABLED and np.any(pending):
-            raise RuntimeError(
+            raise NeedsResetError(
                 f"step(): sub-envs {np.flatnonzero(pending).tolist()} have ended; with autoreset_mode DISABLED "
                 "reset them first with reset(options={'reset_mask': mask})"
             )
@@ -234,7 +253,7 @@ class PlatoonVectorEnv(VectorEnv):
         any_bad = bool(np.any(bad))
         if any_bad and opts.uncertified_action != "keep":
             m = int(lm[np.flatnonzero(bad)[0]])
-            raise ValueError(
+            raise ActionError(
                 f"actions: topology {m} was dropped by the design ({self.gain_table.dropped.get(m)}); "
                 "uncertified_action='keep' applies the current topology instead"
             )
