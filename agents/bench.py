@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from coalenv.errors import ConfigError, DesignError
+
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "RAYON_NUM_THREADS")
 
 
@@ -44,7 +46,7 @@ def _design_in_subprocess(n: int, processes: int, cache_dir: Path) -> dict[str, 
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root, check=False)
     if proc.returncode != 0:
-        raise RuntimeError(f"bench: the design of N={n} failed:\n{proc.stderr[-2000:]}")
+        raise DesignError(f"bench: the design of N={n} failed:\n{proc.stderr[-2000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -221,13 +223,13 @@ def run_bench(
     """
     synthetic_sizes = list(synthetic_sizes or [])
     if set(synthetic_sizes) & set(design_sizes):
-        raise ValueError("a size cannot be both designed and synthetic")
+        raise ConfigError("sizes: a size cannot be both designed and synthetic")
     for n in sizes + design_sizes + synthetic_sizes:
         if not 2 <= n <= 10:
-            raise ValueError(f"sizes: expected N in [2, 10] but found {n}")
+            raise ConfigError(f"sizes: expected N in [2, 10] but found {n}")
     missing = sorted((set(design_sizes) | set(synthetic_sizes)) - set(sizes))
     if missing:
-        raise ValueError(f"design sizes {missing} are not among the sizes {sizes}")
+        raise ConfigError(f"design sizes {missing} are not among the sizes {sizes}")
     for k in THREAD_VARS:
         os.environ[k] = "1"  # takes effect for this process' later imports and every child
     cache_dir = Path(cache_dir or Path("benchmarks") / "runs" / "cache")

@@ -11,14 +11,18 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from coalenv.config import ConfigError, PlatoonConfig, check_keys, read_mapping
+from coalenv.config import PlatoonConfig, check_keys
 from coalenv.episode import EnvOptions, sample_initial_state
+from coalenv.errors import ConfigError, UnknownKeyError
+from coalenv.validate import mapping, read_mapping, shown, unknown_keys
 
 ALGOS = ("ppo", "a2c", "dqn")
 #: The multi-agent (PettingZoo) env: registered in PettingZoo's registry by ``import coalenv``.
 MULTI_AGENT_ID = "coalenv/PlatoonMA-v1"
 ENV_IDS = ("coalenv/Platoon-v0", "coalenv/PlatoonShielded-v0", MULTI_AGENT_ID)
 HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
+#: Keys of a run config file.
+RUN_KEYS = ("env_id", "platoon", "env")
 
 #: Tags of the random streams behind the validation and held-out initial states. Training
 #: seeds its envs with plain integers (SeedSequence(seed)); these streams are
@@ -28,18 +32,18 @@ HELDOUT_TAG = 0x7E57_5E7
 VALIDATION_EPISODES = 20
 
 
-def unknown_name_error(kind: str, name: str, valid: Iterable[str]) -> ValueError:
+def unknown_name_error(kind: str, name: Any, valid: Iterable[str]) -> ConfigError:
     valid = list(valid)
-    near = difflib.get_close_matches(name, valid, n=1, cutoff=0.4)
+    near = difflib.get_close_matches(name, valid, n=1, cutoff=0.4) if isinstance(name, str) else []
     hint = f"; did you mean {near[0]!r}?" if near else ""
-    return ValueError(f"unknown {kind} {name!r}: valid names are {valid}{hint}")
+    return ConfigError(f"unknown {kind} {shown(name)}: valid names are {valid}{hint}")
 
 
-def check_name(kind: str, name: str, valid: Iterable[str]) -> str:
+def check_name(kind: str, name: Any, valid: Iterable[str]) -> str:
     valid = list(valid)
-    if name not in valid:
+    if not isinstance(name, str) or name not in valid:
         raise unknown_name_error(kind, name, valid)
-    return name
+    return str(name)
 
 
 @dataclass(frozen=True)
@@ -52,14 +56,15 @@ class RunConfig:
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], env_id: str | None = None) -> RunConfig:
-        unknown = sorted(set(data) - {"env_id", "platoon", "env"})
+        data = mapping("run config", data, none_ok=False)
+        unknown = unknown_keys(data, RUN_KEYS)
         if unknown:
-            raise ConfigError(f"run config: unknown key(s) {unknown}; valid keys are ['env_id', 'platoon', 'env']")
-        env_opts = dict(data.get("env") or {})
+            raise UnknownKeyError(f"run config: unknown key(s) {unknown}; valid keys are {list(RUN_KEYS)}")
+        env_opts = mapping("env", data.get("env"))
         check_keys(EnvOptions, env_opts)
         eid = env_id or data.get("env_id", "coalenv/Platoon-v0")
-        check_name("env", eid, ENV_IDS)
-        return cls(eid, PlatoonConfig.from_dict(data.get("platoon") or {}), EnvOptions(**env_opts))
+        eid = check_name("env", eid, ENV_IDS)
+        return cls(eid, PlatoonConfig.from_dict(mapping("platoon", data.get("platoon"))), EnvOptions(**env_opts))
 
     @classmethod
     def from_file(cls, path: str | Path | None, env_id: str | None = None) -> RunConfig:
@@ -133,7 +138,7 @@ def check_spaces(model: Any, env: gym.Env | Any, what: str, hint: str = "") -> N
         ms, es = getattr(model, name), getattr(env, name)
         if ms != es:
             shape = f"shape {ms.shape} against {es.shape}" if ms.shape != es.shape else "same shape, other bounds"
-            raise ValueError(
+            raise ConfigError(
                 f"{what}: made for another env or observation layout ({name}: model and env differ, {shape})"
                 + (f"; {hint}" if hint else "")
             )

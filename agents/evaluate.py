@@ -20,6 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from coalenv.errors import ConfigError, MissingFileError
+from coalenv.validate import integer
+
 from .common import HELDOUT_TAG, RunConfig, check_spaces, heldout_initial_states, unknown_name_error
 
 BUILTIN = ("lmi", "centralized", "decentralized", "random", "oracle")
@@ -104,7 +107,7 @@ def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner:
     path = Path(name)
     if not path.exists():
         if "/" in name or name.endswith(".zip"):
-            raise FileNotFoundError(f"{name}: no model there")
+            raise MissingFileError(f"{name}: no model there")
         valid = [*BUILTIN, "lmi:box", "lmi:ellipsoid", "oracle:DEPTH", "PATH_TO_MODEL"]
         raise unknown_name_error("policy", name, valid)
     return load_model_runner(path, run)
@@ -120,7 +123,7 @@ def load_model_runner(path: Path, run: RunConfig) -> PolicyRunner:
     # the run folder: the model's own folder, or one up for best/ and checkpoints/
     folder = next((f for f in (model_path.parent, model_path.parent.parent) if (f / "args.yml").exists()), None)
     if folder is None:
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"{model_path}: no args.yml beside it or one folder up (was it saved by `coalenv train`?)"
         )
     args_path = folder / "args.yml"
@@ -175,9 +178,10 @@ def evaluate(
 ) -> dict[str, Any]:
     """Run every policy on the same initial conditions; return the JSON document."""
     if not names:
-        raise ValueError("policies: expected at least one policy name")
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes: expected an integer >= 1 but found {episodes!r}")
+        raise ConfigError("policies: expected at least one policy name")
+    # one episode is allowed: its statistics have no interval (ci95 None, "-" in the table)
+    episodes = integer("episodes", episodes, 1)
+    seed = integer("seed", seed, 0)
     given = states is not None
     states = states if given else heldout_initial_states(run, episodes, seed)
     # one disturbance seed per episode, shared by every policy (paired comparison)
@@ -206,6 +210,11 @@ def evaluate(
     }
 
 
+def _ci(ci: list[float] | None, fmt: str) -> str:
+    """A 95 % interval as ``[low, high]``, or ``-`` when there is none (one episode)."""
+    return f"[{ci[0]:{fmt}}, {ci[1]:{fmt}}]" if ci else "-"
+
+
 def markdown_table(doc: dict[str, Any]) -> str:
     pol = doc["policies"]
     head = ["policy", "total cost (mean ± std)", "95 % CI", "J_x", "J_e", "comm", "links on", "switches"]
@@ -215,13 +224,9 @@ def markdown_table(doc: dict[str, Any]) -> str:
         t = e["total"]
         vs = e.get("vs_lmi")
         rg = e.get("regret_vs_oracle")
-        vs_s = (
-            f"{100 * vs['relative']:+.2f} % [{vs['ci95'][0]:+.1f}, {vs['ci95'][1]:+.1f}]"
-            if vs and name != "lmi"
-            else "-"
-        )
+        vs_s = f"{100 * vs['relative']:+.2f} % {_ci(vs['ci95'], '+.1f')}" if vs and name != "lmi" else "-"
         rg_s = f"{rg['mean']:.1f} ({100 * rg['relative']:+.2f} %)" if rg else "-"
-        ci_s = f"[{t['ci95'][0]:.1f}, {t['ci95'][1]:.1f}]" if t["ci95"] else "-"
+        ci_s = _ci(t["ci95"], ".1f")
         lines.append(
             f"| {name} | {t['mean']:.1f} ± {t['std']:.1f} | {ci_s} "
             f"| {e['J_x']['mean']:.1f} | {e['J_e']['mean']:.2f} | {e['comm']['mean']:.1f} "

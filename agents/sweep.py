@@ -62,10 +62,12 @@ from typing import Any
 import numpy as np
 import yaml
 
-from coalenv.config import ConfigError, PlatoonConfig
-from coalenv.errors import SweepError
+from coalenv.config import PlatoonConfig
+from coalenv.errors import ConfigError, SweepError
+from coalenv.validate import integer, plain, shown
 
 from .common import ALGOS, ENV_IDS, MULTI_AGENT_ID, RunConfig
+from .hyperparameters import MAX_ENVS, check_hyperparams
 
 #: Top-level keys of a spec.
 SPEC_KEYS = ("name", "description", "trial", "grid", "search", "metric", "mode")
@@ -224,10 +226,12 @@ def _check_keys(src: str, where: tuple, data: Any, valid: Iterable[str]) -> dict
 
 
 def _int(src: str, where: tuple, v: Any, low: int, high: int | None = None) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < low or (high is not None and v > high):
+    """An integer (Python, numpy or an integral float) in range, as an ``int``."""
+    try:
+        return integer("", v, low, high)
+    except ConfigError as exc:
         rng = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise ConfigError(f"{_where(src, *where)}: expected an integer {rng} but found {v!r}")
-    return v
+        raise type(exc)(f"{_where(src, *where)}: expected an integer {rng} but found {shown(v)}") from None
 
 
 def read_spec(path: str | Path) -> dict[str, Any]:
@@ -246,7 +250,7 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
     else:
         src = src or "sweep spec"
         name_default = "sweep"
-    spec = _check_keys(src, (), spec, SPEC_KEYS)
+    spec = _check_keys(src, (), plain(spec), SPEC_KEYS)  # numpy values as Python ones
     name = spec.get("name", name_default)
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name):
         raise ConfigError(f"{src}: name: expected letters, digits, '.', '_' or '-' but found {name!r}")
@@ -260,8 +264,9 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
     base = {**DEFAULT_TRIAL, **base}
     grid = _check_keys(src, ("grid",), spec.get("grid"), SWEEP_VARS)
     for var, values in grid.items():
-        if not isinstance(values, list) or not values:
+        if not isinstance(values, (list, tuple)) or not values:
             raise ConfigError(f"{_where(src, 'grid', var)}: expected a non-empty list of values but found {values!r}")
+        grid[var] = values = list(values)
         dup = [v for i, v in enumerate(values) if v in values[:i]]
         if dup:
             raise ConfigError(f"{_where(src, 'grid', var)}: value {dup[0]!r} is given twice")
@@ -463,13 +468,14 @@ def _trial(src: str, where: tuple, base: Mapping[str, Any], params: Mapping[str,
         raise ConfigError(f"{here}: algo 'dqn' needs a Discrete action space; the multi-agent env is MultiBinary")
     if "timesteps" not in t:
         raise ConfigError(f"{src}: trial.timesteps: required (env steps of training per trial)")
-    _int(here, ("timesteps",), t["timesteps"], 1)
-    _int(here, ("seed",), t["seed"], 0, MAX_TRAIN_SEED)
+    t["timesteps"] = _int(here, ("timesteps",), t["timesteps"], 1)
+    t["seed"] = _int(here, ("seed",), t["seed"], 0, MAX_TRAIN_SEED)
     if t["n_envs"] is not None:
-        _int(here, ("n_envs",), t["n_envs"], 1)
+        t["n_envs"] = _int(here, ("n_envs",), t["n_envs"], 1, MAX_ENVS)
+    # one evaluation episode is allowed: its statistics have no interval (ci95 None)
     for k in ("eval_episodes", "eval_freq", "checkpoint_freq"):
-        _int(here, (k,), t[k], 1)
-    _int(here, ("eval_seed",), t["eval_seed"], 0)
+        t[k] = _int(here, (k,), t[k], 1)
+    t["eval_seed"] = _int(here, ("eval_seed",), t["eval_seed"], 0)
     if not isinstance(t["plots"], bool):
         raise ConfigError(f"{here}: plots: expected true or false but found {t['plots']!r}")
     policies = _check_policies(here, t["policies"])
@@ -482,8 +488,8 @@ def _trial(src: str, where: tuple, base: Mapping[str, Any], params: Mapping[str,
         hp = dict(hp.get(t["algo"]) or {}) or None
     try:
         run = RunConfig.from_mapping({"env_id": t["env_id"], "platoon": platoon, "env": env})
-    except (ConfigError, ValueError, TypeError) as exc:
-        raise ConfigError(f"{here}: {exc}") from None
+    except ConfigError as exc:
+        raise type(exc)(f"{here}: {exc}") from None
     if check_only:
         return None  # type: ignore[return-value]
     trial = Trial(
@@ -527,18 +533,19 @@ def _check_policies(here: str, policies: Any) -> tuple[str, ...]:
 
 
 def _check_hyperparams(src: str, t: Trial) -> None:
+    """The trial's hyperparameters (the shipped ones updated by ``trial.hyperparams``), as `coalenv train`
+    will check them, before Ray starts."""
     from .train import load_hyperparams
 
-    with tempfile.TemporaryDirectory() as d:
-        path = None
-        if t.hyperparams:
-            path = Path(d) / "hyperparams.yml"
-            path.write_text(yaml.safe_dump({t.env_id: t.hyperparams}))
-        try:
-            load_hyperparams(t.algo, t.env_id, path)
-        except ConfigError as exc:
-            msg = str(exc).replace(str(path), "trial.hyperparams") if path else str(exc)
-            raise ConfigError(f"{src}: {msg}") from None
+    hp = load_hyperparams(t.algo, t.env_id, n_envs=t.n_envs)
+    if t.hyperparams:
+        check_hyperparams(
+            t.algo,
+            {**hp, **t.hyperparams},
+            f"{src}: trial.hyperparams.{t.algo}",
+            n_envs=t.n_envs,
+            multi_agent=t.env_id == MULTI_AGENT_ID,
+        )
 
 
 def _fmt(v: Any) -> str:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import re
 import shlex
 import signal
@@ -14,9 +13,11 @@ from typing import Any
 
 import yaml
 
-from coalenv.config import ConfigError
+from coalenv.errors import ConfigError, MissingExtraError
+from coalenv.validate import integer, load_yaml, mapping
 
 from .common import ALGOS, HYPERPARAMS_DIR, FixedInitialStates, RunConfig, check_name, validation_initial_states
+from .hyperparameters import MAX_ENVS, RESERVED, check_hyperparams  # noqa: F401  (RESERVED re-exported)
 
 #: Training seeds stay below this, so that no training env stream is a test stream.
 MAX_TRAIN_SEED = 2**31 - 1
@@ -28,55 +29,52 @@ def algo_class(algo: str):
     try:
         import stable_baselines3 as sb3
     except ImportError:
-        raise ImportError(
+        raise MissingExtraError(
             "training needs the RL extra: pip install torch==2.13.0 && pip install 'coalenv[rl]'"
         ) from None
 
     return {"ppo": sb3.PPO, "a2c": sb3.A2C, "dqn": sb3.DQN}[algo]
 
 
-#: Constructor arguments that `train` sets itself and a hyperparameter file may not.
-RESERVED = {"self", "env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model"}
-
-
 def _read_hyperparams(p: Path) -> dict[str, Any]:
+    """A hyperparameter file: YAML (duplicate keys refused) mapping env ids to hyperparameters."""
     try:
-        data = yaml.safe_load(p.read_text()) or {}
+        text = p.read_text()
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read the file ({exc.strerror or exc})") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: not valid YAML ({' '.join(str(exc).split())})") from None
+    data = load_yaml(text, str(p))
+    if data is None:
+        return {}
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping of env ids to hyperparameters")
     return data
 
 
-def load_hyperparams(algo: str, env_id: str, path: str | Path | None = None) -> dict[str, Any]:
-    """The hyperparameters of ``algo`` for ``env_id``: the shipped yaml, updated by ``path``'s entry."""
+def load_hyperparams(
+    algo: str,
+    env_id: str,
+    path: str | Path | None = None,
+    n_envs: int | None = None,
+) -> dict[str, Any]:
+    """The hyperparameters of ``algo`` for ``env_id``: the shipped yaml, updated by ``path``'s entry,
+    checked against what SB3 accepts (`agents.hyperparameters`) before any training starts;
+    ``n_envs`` is the command line's, when given."""
+    check_name("algorithm", algo, ALGOS)
     shipped = HYPERPARAMS_DIR / f"{algo}.yml"
-    hp = dict(_read_hyperparams(shipped).get(env_id) or {})
+    hp = mapping(f"{shipped}: {env_id}", _read_hyperparams(shipped).get(env_id))
+    src = str(shipped)
     if path:
         p = Path(path)
         data = _read_hyperparams(p)
         if env_id not in data:
-            raise ConfigError(f"{p}: no hyperparameters for {env_id!r}; it has {sorted(data)}")
-        hp.update(data[env_id] or {})  # the file's keys replace the shipped ones, the rest stay
+            raise ConfigError(f"{p}: no hyperparameters for {env_id!r}; it has {sorted(data, key=str)}")
+        hp.update(mapping(f"{p}: {env_id}", data[env_id]))  # the file's keys replace the shipped ones
+        src = str(p)
     elif not hp:
         raise ConfigError(f"{shipped}: no hyperparameters for {env_id!r}")
-    cls = algo_class(algo)
-    valid = (set(inspect.signature(cls.__init__).parameters) - RESERVED) | {"n_envs"}
-    unknown = sorted(set(hp) - valid)
-    if unknown:
-        import difflib
+    from .common import MULTI_AGENT_ID
 
-        near = {k: difflib.get_close_matches(k, sorted(valid), n=1) for k in unknown}
-        hints = "; ".join(f"{k!r}: did you mean {v[0]!r}?" for k, v in near.items() if v)
-        raise ConfigError(
-            f"{path or shipped}: unknown hyperparameter(s) {unknown} for {algo}"
-            + (f" ({hints})" if hints else "")
-            + f"; valid: {sorted(valid)}"
-        )
-    return hp
+    return check_hyperparams(algo, hp, src, n_envs=n_envs, multi_agent=env_id == MULTI_AGENT_ID)
 
 
 def make_train_env(run: RunConfig, n_envs: int, seed: int):
@@ -130,18 +128,15 @@ def train(
     cls = algo_class(algo)
     run = RunConfig.from_file(config, env_id)
     if run.multi_agent and algo == "dqn":
-        raise ValueError("algorithm 'dqn' needs a Discrete action space; the multi-agent env is MultiBinary per car")
-    for name, v, low in (("timesteps", timesteps, 1), ("seed", seed, 0)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < low:
-            raise ValueError(f"{name}: expected an integer >= {low} but found {v!r}")
-    if seed > MAX_TRAIN_SEED:
-        raise ValueError(f"seed: expected at most {MAX_TRAIN_SEED} but found {seed}")
-    hp = load_hyperparams(algo, run.env_id, hyperparams)
+        raise ConfigError("algorithm 'dqn' needs a Discrete action space; the multi-agent env is MultiBinary per car")
+    timesteps = integer("timesteps", timesteps, 1)
+    seed = integer("seed", seed, 0, MAX_TRAIN_SEED)
+    eval_freq = integer("eval_freq", eval_freq, 1)
+    checkpoint_freq = integer("checkpoint_freq", checkpoint_freq, 1)
+    n_envs = None if n_envs is None else integer("n_envs", n_envs, 1, MAX_ENVS)
+    hp = load_hyperparams(algo, run.env_id, hyperparams, n_envs=n_envs)
     n_envs = int(n_envs or hp.pop("n_envs", 1))
     hp.pop("n_envs", None)
-    for name, v in (("n_envs", n_envs), ("eval_freq", eval_freq), ("checkpoint_freq", checkpoint_freq)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name}: expected an integer >= 1 but found {v!r}")
     policy = hp.pop("policy", "MlpPolicy")
     out = Path(out)
     if not resume and ((out / "model.zip").exists() or latest_checkpoint(out) is not None):
@@ -301,7 +296,7 @@ def _check_resume_matches(out: Path, algo: str, run: RunConfig, seed: int, n_env
     if saved_cfg != yaml.safe_load(yaml.safe_dump(run.to_dict(), sort_keys=False)):
         diff.append("config")
     if diff:
-        raise ValueError(f"--resume: {out} was trained with other {diff}; resume with the same arguments")
+        raise ConfigError(f"--resume: {out} was trained with other {diff}; resume with the same arguments")
 
 
 def _append_command(out: Path, argv: list[str] | None) -> None:

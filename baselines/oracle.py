@@ -18,6 +18,7 @@ import numpy as np
 
 from coalenv.core import PlatoonCore
 from coalenv.episode import EnvOptions
+from coalenv.errors import ConfigError
 from coalenv.switching import SwitchingRule
 
 from .policies import Policy
@@ -52,9 +53,9 @@ class LookaheadOracle(Policy):
     ) -> None:
         super().__init__(table.config, layout, action_format)
         if not layout.privileged:
-            raise ValueError("LookaheadOracle needs the true state: make the env with observe='true'")
+            raise ConfigError("LookaheadOracle needs the true state: make the env with observe='true'")
         if isinstance(depth, bool) or not isinstance(depth, int) or depth < 1:
-            raise ValueError(f"depth: expected an integer >= 1 but found {depth!r}")
+            raise ConfigError(f"depth: expected an integer >= 1 but found {depth!r}")
         self.table = table
         self.depth = depth
         self.horizon_steps = int(horizon_steps)

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from coalenv.config import PlatoonConfig
+from coalenv.errors import ConfigError, ConfigTypeError
 from coalenv.gains import GainTable
 from coalenv.observation import ObservationLayout
 from coalenv.switching import SwitchingRule
@@ -27,9 +28,9 @@ class Policy:
 
     def __init__(self, config: PlatoonConfig, layout: ObservationLayout, action_format: str) -> None:
         if action_format not in ACTION_FORMATS:
-            raise ValueError(f"action_format: expected one of {ACTION_FORMATS} but found {action_format!r}")
+            raise ConfigError(f"action_format: expected one of {ACTION_FORMATS} but found {action_format!r}")
         if layout.n_cars != config.n_cars or layout.n_links != config.n_links:
-            raise ValueError(
+            raise ConfigError(
                 f"layout: expected N={config.n_cars}, L={config.n_links} but found "
                 f"N={layout.n_cars}, L={layout.n_links}"
             )
@@ -44,7 +45,9 @@ class Policy:
             table = base.gain_table
             layout = base.observation_layout
         except AttributeError:
-            raise TypeError("from_env: expected a coalenv env with `gain_table` and `observation_layout`") from None
+            raise ConfigTypeError(
+                "from_env: expected a coalenv env with `gain_table` and `observation_layout`"
+            ) from None
         fmt = getattr(base, "action_format", "discrete")
         return table, layout, fmt
 
@@ -69,7 +72,7 @@ class Policy:
         single = obs.ndim == 1
         batch = obs[None, :] if single else obs
         if batch.ndim != 2:
-            raise ValueError(
+            raise ConfigError(
                 f"observation: expected shape ({self.layout.size},) or (n, {self.layout.size}) but found {obs.shape}"
             )
         fields = self.layout.decode(batch)
@@ -137,7 +140,7 @@ class FixedTopology(Policy):
         elif mask == "decentralized":
             mask = 0
         elif isinstance(mask, str):
-            raise ValueError(f"mask: expected 'centralized', 'decentralized' or an int but found {mask!r}")
+            raise ConfigError(f"mask: expected 'centralized', 'decentralized' or an int but found {mask!r}")
         return cls(table.config, layout, int(mask), fmt)
 
     def _decide(self, f: dict[str, np.ndarray], i: int) -> int:
