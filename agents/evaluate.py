@@ -14,6 +14,7 @@ import csv
 import json
 import math
 import re
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,7 @@ import numpy as np
 from coalenv.errors import ConfigError, MissingFileError
 from coalenv.validate import integer
 
-from .common import HELDOUT_TAG, RunConfig, check_spaces, heldout_initial_states, unknown_name_error
+from .common import ALGOS, ENV_IDS, HELDOUT_TAG, RunConfig, check_spaces, heldout_initial_states, unknown_name_error
 
 BUILTIN = ("lmi", "centralized", "decentralized", "random", "oracle")
 METRICS = ("total", "J_x", "J_e", "comm", "links_mean", "switches")
@@ -127,8 +128,17 @@ def load_model_runner(path: Path, run: RunConfig) -> PolicyRunner:
             f"{model_path}: no args.yml beside it or one folder up (was it saved by `coalenv train`?)"
         )
     args_path = folder / "args.yml"
-    args = yaml.safe_load(args_path.read_text())
-    model = algo_class(args["algo"]).load(model_path, device="cpu")
+    try:
+        args = yaml.safe_load(args_path.read_text())
+    except yaml.YAMLError:
+        args = None
+    if not (isinstance(args, dict) and args.get("algo") in ALGOS and args.get("env") in ENV_IDS):
+        raise ConfigError(f"{args_path}: not an args.yml written by `coalenv train` (no valid algo and env)")
+    try:
+        model = algo_class(args["algo"]).load(model_path, device="cpu")
+    except (ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        raise ConfigError(f"{model_path}: not a {args['algo']} model that Stable-Baselines3 can load ({why})") from None
     env_id = args["env"]
     label = f"{args['algo']}:{folder.name}" + ("" if model_path.parent == folder else f"/{model_path.stem}")
     hint = f"it was trained with {folder / 'config.yml'}: pass it with --config"

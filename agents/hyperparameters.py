@@ -81,14 +81,6 @@ def _gradient_steps(name: str, v: Any) -> int:
     return n
 
 
-def _train_freq(name: str, v: Any) -> int | list:
-    if isinstance(v, (list, tuple)):
-        if len(v) != 2 or v[1] not in ("step", "episode"):
-            raise ConfigError(f"{name}: expected an integer or [integer, 'step' or 'episode'] but found {shown(v)}")
-        return [integer(f"{name}[0]", v[0], 1), str(v[1])]  # a list: YAML writes it back the same
-    return integer(name, v, 1)
-
-
 def _net_arch(name: str, v: Any) -> Any:
     def layers(where: str, x: Any) -> list[int]:
         if not isinstance(x, (list, tuple)):
@@ -138,7 +130,7 @@ RULES: dict[str, Callable[[str, Any], Any]] = {
     "buffer_size": _int_from(1),
     "learning_starts": _int_from(0),
     "tau": _probability,
-    "train_freq": _train_freq,
+    "train_freq": _int_from(1),  # SB3's (n, "episode") needs a tuple, which YAML cannot write
     "gradient_steps": _gradient_steps,
     "replay_buffer_class": _none_only,
     "replay_buffer_kwargs": _mapping_or_none,

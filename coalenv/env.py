@@ -34,6 +34,7 @@ from .episode import (  # noqa: F401  (re-exported: the env's options and episod
 from .errors import ActionError, ConfigError, ConfigTypeError, NeedsResetError
 from .gains import GainTable, design_gains, fingerprint
 from .observation import RHO_SCALE, U_SCALE, X_SCALE, ObservationLayout
+from .validate import seed as check_seed
 
 
 def observation_readout(layout: ObservationLayout) -> np.ndarray:
@@ -256,7 +257,7 @@ class PlatoonEnv(gym.Env):
 
     # --------------------------------------------------------------- API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=check_seed(seed))
         cfg = self.config
         given = check_reset_options(options, cfg)
         x0, xhat0 = given if given is not None else sample_initial_state(self.np_random, cfg, self.options)

@@ -32,6 +32,7 @@ from .errors import ActionError, ConfigError, NeedsResetError, UnknownNameError
 from .gains import GainTable
 from .observation import RHO_SCALE, U_SCALE, X_SCALE
 from .validate import choice, mapping, shown
+from .validate import seed as check_seed
 
 LINK_RULES = ("both", "either")
 REWARDS = ("team", "local")
@@ -263,7 +264,7 @@ class PlatoonParallelEnv(ParallelEnv):
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self.np_random = np.random.default_rng(seed)
+            self.np_random = np.random.default_rng(check_seed(seed))
         options = mapping("reset options", options)
         if options:
             known = set(RESET_KEYS)

@@ -116,8 +116,7 @@ def nonneg(name: str, value: Any, high: float = HUGE, *, noun: str = "value") ->
 
 def integer(name: str, value: Any, low: int | None = None, high: int | None = None) -> int:
     """An integer in ``[low, high]``: a Python or numpy int, or an integral float (``4.0``)."""
-    rng = " ".join(p for p in (f">= {low}" if low is not None else "", f"<= {high}" if high is not None else "") if p)
-    what = f"an integer {rng}".rstrip()
+    what = "an integer" if low is None else f"an integer >= {low}"
     if is_integer(value):
         v = int(value)
     elif isinstance(value, (float, np.floating)) and not is_bool(value):
@@ -132,6 +131,11 @@ def integer(name: str, value: Any, low: int | None = None, high: int | None = No
     if high is not None and v > high:
         raise ConfigError(f"{name}: expected an integer <= {high} but found {shown(value)}")
     return v
+
+
+def seed(value: Any, name: str = "seed") -> int | None:
+    """A reset seed: None, or an integer >= 0 (numpy integers too; a bool is refused)."""
+    return None if value is None else integer(name, value, 0)
 
 
 def flag(name: str, value: Any) -> bool:
@@ -362,6 +366,7 @@ __all__ = [
     "read_mapping",
     "real",
     "real_array",
+    "seed",
     "shown",
     "unknown_keys",
 ]

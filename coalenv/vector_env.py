@@ -44,6 +44,7 @@ from .errors import ActionError, ConfigError, ConfigTypeError, NeedsResetError
 from .gains import GainTable
 from .observation import RHO_SCALE
 from .validate import is_integer, items, mapping, real_array, shown
+from .validate import seed as check_seed
 
 
 def _autoreset_mode(value: Any) -> AutoresetMode:
@@ -196,9 +197,9 @@ class PlatoonVectorEnv(VectorEnv):
         if seed is None:
             seeds = [None] * K
         elif is_integer(seed):
-            seeds = [int(seed) + i for i in range(K)]
+            seeds = [check_seed(seed) + i for i in range(K)]
         else:
-            seeds = list(items("seed", seed, K, "seeds"))
+            seeds = [check_seed(s, f"seed[{i}]") for i, s in enumerate(items("seed", seed, K, "seeds"))]
         options = mapping("reset options", options)
         reset_mask = options.pop("reset_mask", None)
         which = np.ones(K, dtype=bool) if reset_mask is None else _reset_mask(reset_mask, K)
