@@ -63,9 +63,11 @@ _INT_TYPES = (int, np.int64, np.int32, np.intp)
 
 def action_to_mask(action: Any, space: spaces.Space, weights: np.ndarray) -> int:
     """The link bitmask of an element of ``space`` (``Discrete`` or ``MultiBinary``), or ``ValueError``."""
-    if isinstance(action, (bool, np.bool_)) or not space.contains(action):  # True is not the action 1
+    if not space.contains(action):
         raise ActionError(f"action: expected an element of {space} but found {action!r}")
     if isinstance(space, spaces.Discrete):
+        if isinstance(action, (bool, np.bool_)):  # Discrete.contains(True) holds, but True is no action
+            raise ActionError(f"action: expected an element of {space} but found {action!r}")
         return int(action)
     return int(np.asarray(action).astype(np.int64) @ weights)
 
