@@ -33,7 +33,7 @@ import numpy as np
 from .atomic import write_npz
 from .config import DESIGN_FIELDS, DESIGN_VERSION, DesignOptions, PlatoonConfig
 from .design import TopologyGains, design_all, transient_reason, verify_topology
-from .errors import CacheWarning, ConfigTypeError, DesignError, GainTableError, VerificationError
+from .errors import CacheWarning, ConfigTypeError, DesignError, GainTableError, UnknownNameError, VerificationError
 from .stagecache import checksum
 from .topology import n_links_on, n_topologies, paper_name
 
@@ -88,8 +88,8 @@ class GainTable:
             return self.gains[int(mask)]
         except KeyError:
             if int(mask) in self.dropped:
-                raise KeyError(f"topology {mask} was dropped: {self.dropped[int(mask)]}") from None
-            raise KeyError(f"topology {mask} is not in this table (valid: {list(self.gains)})") from None
+                raise UnknownNameError(f"topology {mask} was dropped: {self.dropped[int(mask)]}") from None
+            raise UnknownNameError(f"topology {mask} is not in this table (valid: {list(self.gains)})") from None
 
     def __contains__(self, mask: object) -> bool:
         return mask in self.gains

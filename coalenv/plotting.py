@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import save_figure
+from .errors import MissingExtraError
 from .experiment import Trajectory
 from .topology import n_topologies, paper_name
 
@@ -24,7 +25,9 @@ def pyplot_module():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise ImportError("plots need matplotlib: pip install 'coalenv[plot]' (or pip install matplotlib)") from None
+        raise MissingExtraError(
+            "plots need matplotlib: pip install 'coalenv[plot]' (or pip install matplotlib)"
+        ) from None
     return plt
 
 

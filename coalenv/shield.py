@@ -23,6 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from .errors import ConfigTypeError
 from .switching import budget_allows, check_budget
 
 #: Keys the shield adds to every reset's and step's info.
@@ -54,7 +55,7 @@ class CertificateShield(gym.Wrapper):
         super().__init__(env)
         base = env.unwrapped
         if not hasattr(base, "certificate_bounds"):
-            raise TypeError("CertificateShield: expected a coalenv PlatoonEnv")
+            raise ConfigTypeError("env: CertificateShield expects a coalenv PlatoonEnv")
         self.budget = check_budget(budget)
         self._r0 = math.nan
         self._spent = 0.0
