@@ -22,7 +22,8 @@ MULTI_AGENT_ID = "coalenv/PlatoonMA-v1"
 ENV_IDS = ("coalenv/Platoon-v0", "coalenv/PlatoonShielded-v0", MULTI_AGENT_ID)
 HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
 #: Keys of a run config file.
-RUN_KEYS = ("env_id", "platoon", "env")
+RUN_KEYS = ("env_id", "platoon", "env", "shield_budget")
+SHIELDED_ID = "coalenv/PlatoonShielded-v0"
 
 #: Tags of the random streams behind the validation and held-out initial states. Training
 #: seeds its envs with plain integers (SeedSequence(seed)); these streams are
@@ -53,6 +54,18 @@ class RunConfig:
     env_id: str = "coalenv/Platoon-v0"
     platoon: PlatoonConfig = field(default_factory=PlatoonConfig.paper)
     env: EnvOptions = field(default_factory=EnvOptions)
+    shield_budget: float = 0.0
+    """``B`` of ``coalenv/PlatoonShielded-v0`` (0: the paper's rule); only for that env."""
+
+    def __post_init__(self) -> None:
+        from coalenv.switching import check_budget
+
+        object.__setattr__(self, "shield_budget", check_budget(self.shield_budget))
+        if self.shield_budget != 0.0 and self.env_id != SHIELDED_ID:
+            raise ConfigError(
+                f"shield_budget: only {SHIELDED_ID} has a shield but the env is {self.env_id} "
+                f"(found shield_budget = {self.shield_budget!r})"
+            )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], env_id: str | None = None) -> RunConfig:
@@ -64,7 +77,12 @@ class RunConfig:
         check_keys(EnvOptions, env_opts)
         eid = env_id or data.get("env_id", "coalenv/Platoon-v0")
         eid = check_name("env", eid, ENV_IDS)
-        return cls(eid, PlatoonConfig.from_dict(mapping("platoon", data.get("platoon"))), EnvOptions(**env_opts))
+        return cls(
+            eid,
+            PlatoonConfig.from_dict(mapping("platoon", data.get("platoon"))),
+            EnvOptions(**env_opts),
+            data.get("shield_budget", 0.0),
+        )
 
     @classmethod
     def from_file(cls, path: str | Path | None, env_id: str | None = None) -> RunConfig:
@@ -75,12 +93,16 @@ class RunConfig:
     def to_dict(self) -> dict[str, Any]:
         import dataclasses
 
-        return {"env_id": self.env_id, "platoon": self.platoon.to_dict(), "env": dataclasses.asdict(self.env)}
+        out = {"env_id": self.env_id, "platoon": self.platoon.to_dict(), "env": dataclasses.asdict(self.env)}
+        if self.env_id == SHIELDED_ID:
+            out["shield_budget"] = self.shield_budget
+        return out
 
     def env_kwargs(self, **overrides: Any) -> dict[str, Any]:
         import dataclasses
 
-        return {"config": self.platoon, **dataclasses.asdict(self.env), **overrides}
+        shield = {"shield_budget": self.shield_budget} if self.env_id == SHIELDED_ID else {}
+        return {"config": self.platoon, **dataclasses.asdict(self.env), **shield, **overrides}
 
     def make_env(self, **overrides: Any) -> gym.Env:
         """One single-agent env (the multi-agent id gives the underlying Platoon env)."""

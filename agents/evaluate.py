@@ -22,7 +22,16 @@ import numpy as np
 from coalenv.errors import ConfigError, MissingFileError
 from coalenv.validate import integer
 
-from .common import ALGOS, ENV_IDS, HELDOUT_TAG, RunConfig, check_spaces, heldout_initial_states, unknown_name_error
+from .common import (
+    ALGOS,
+    ENV_IDS,
+    HELDOUT_TAG,
+    SHIELDED_ID,
+    RunConfig,
+    check_spaces,
+    heldout_initial_states,
+    unknown_name_error,
+)
 
 BUILTIN = ("lmi", "centralized", "decentralized", "random", "oracle")
 METRICS = ("total", "J_x", "J_e", "comm", "links_mean", "switches")
@@ -149,8 +158,10 @@ def load_model_runner(path: Path, run: RunConfig) -> PolicyRunner:
         env = RunConfig(env_id, run.platoon, run.env).make_parallel_env()
         check_spaces(model, _AgentSpaces(env), str(model_path), hint)
         return PolicyRunner(label, model, env, multi_agent=True)
-    shielded = env_id == "coalenv/PlatoonShielded-v0"
-    model_run = RunConfig("coalenv/PlatoonShielded-v0" if shielded else "coalenv/Platoon-v0", run.platoon, run.env)
+    shielded = env_id == SHIELDED_ID
+    # a shielded model runs behind the shield (and its budget) it was trained with
+    budget = (trained.shield_budget if trained is not None else run.shield_budget) if shielded else 0.0
+    model_run = RunConfig(SHIELDED_ID if shielded else "coalenv/Platoon-v0", run.platoon, run.env, budget)
     env = model_run.make_env()
     check_spaces(model, env, str(model_path), hint)
     return PolicyRunner(label, model, env)
