@@ -110,7 +110,9 @@ def add_agent_commands(sub: argparse._SubParsersAction) -> None:
         "--policies",
         default="lmi,centralized,decentralized,random,oracle",
         help="comma-separated: lmi (lmi:box, lmi:ellipsoid pick its worst case), centralized, decentralized, "
-        "random, oracle (oracle:D looks D periods ahead), or paths to trained models",
+        "random, oracle (oracle:D looks D periods ahead), hindsight (the cheapest schedule of each episode, "
+        "an exact bound; hindsight:paper keeps the paper's condition, hindsight:B a certificate budget B), "
+        "or paths to trained models",
     )
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=0, help="selects the held-out set (never used in training)")

@@ -34,6 +34,8 @@ from .common import (
 )
 
 BUILTIN = ("lmi", "centralized", "decentralized", "random", "oracle")
+#: Reference rows: the cheapest schedule of each episode in hindsight, free or certified.
+HINDSIGHT = ("hindsight", "hindsight:paper", "hindsight:B")
 METRICS = ("total", "J_x", "J_e", "comm", "links_mean", "switches")
 
 
@@ -90,9 +92,69 @@ class PolicyRunner:
             yield next(iter(infos.values()))
 
 
-def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner:
-    """A built-in policy by name, or a trained model by its path (file or run folder)."""
+@dataclass
+class HindsightRunner:
+    """A reference row: the cheapest schedule of each episode, known in hindsight
+    (`coalenv.bounds.hindsight_bound`), free or under a certificate.
+
+    Its cost is the schedule's, simulated as the env charges it; ``lower_bound`` and
+    ``gap`` say how far from proven optimal that schedule is. No policy that decides
+    from what it has seen so far can cost less than ``lower_bound`` on the episode.
+    """
+
+    name: str
+    certificate: str | float | None
+    env: Any
+
+    def episode(self, x0: np.ndarray, xhat0: np.ndarray, seed: int) -> dict[str, Any]:
+        from coalenv.bounds import hindsight_bound
+
+        base = self.env.unwrapped
+        opts = {"initial_state": x0, "initial_estimate": xhat0}
+        b = hindsight_bound(base.gain_table, base.options, seed, opts, certificate=self.certificate)
+        tops = list(b.schedule)
+        # every link is on at reset
+        switches = sum(a != b for a, b in zip([base.n_topologies - 1, *tops[:-1]], tops))
+        return {
+            "total": b.cost,
+            "J_x": b.J_x,
+            "J_e": b.J_e,
+            "comm": b.comm,
+            "links_mean": float(np.mean([bin(m).count("1") for m in tops])),
+            "switches": switches,
+            "topologies": tops,
+            "lower_bound": b.lower_bound,
+            "gap": b.gap,
+        }
+
+
+def hindsight_certificate(name: str) -> str | float | None | bool:
+    """The certificate of a ``hindsight``, ``hindsight:paper`` or ``hindsight:B`` row (False: not one)."""
+    if name == "hindsight":
+        return None
+    m = re.fullmatch(r"hindsight:(.+)", name)
+    if not m:
+        return False
+    if m.group(1) == "paper":
+        return "paper"
+    try:
+        budget = float(m.group(1))
+    except ValueError:
+        raise ConfigError(
+            f"policies: {name!r}: expected hindsight, hindsight:paper or hindsight:B with a budget B >= 0"
+        ) from None
+    from coalenv.switching import check_budget
+
+    return check_budget(budget, f"policies: {name}: the budget")
+
+
+def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner | HindsightRunner:
+    """A built-in policy by name, a hindsight reference row, or a trained model by its path."""
     from baselines import FixedTopology, LMISwitcher, LookaheadOracle, RandomTopology
+
+    cert = hindsight_certificate(name)
+    if cert is not False:
+        return HindsightRunner(name, cert, run.make_env())
 
     m = re.fullmatch(r"oracle:(\d+)", name)
     if m:  # a deeper lookahead: oracle:D tries every sequence of D topologies
@@ -116,7 +178,7 @@ def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner:
     if not path.exists():
         if "/" in name or name.endswith(".zip"):
             raise MissingFileError(f"{name}: no model there")
-        valid = [*BUILTIN, "lmi:box", "lmi:ellipsoid", "oracle:DEPTH", "PATH_TO_MODEL"]
+        valid = [*BUILTIN, "lmi:box", "lmi:ellipsoid", "oracle:DEPTH", *HINDSIGHT, "PATH_TO_MODEL"]
         raise unknown_name_error("policy", name, valid)
     return load_model_runner(path, run)
 
@@ -220,6 +282,18 @@ def evaluate(
                 s = summarize(d)
                 s["relative"] = s["mean"] / float(np.mean(ref))
                 entry[ref_key] = s
+    bound_name = next((n for n in names if hindsight_certificate(n) is None), None)
+    if bound_name is not None:  # the exact free bound: regret and the share of the room LMI -> bound
+        lower = [e["lower_bound"] for e in results[bound_name]["per_episode"]]
+        lmi = [e["total"] for e in results["lmi"]["per_episode"]] if "lmi" in results else None
+        for entry in results.values():
+            total = [e["total"] for e in entry["per_episode"]]
+            s = summarize([t - lb for t, lb in zip(total, lower)])
+            s["relative"] = s["mean"] / float(np.mean(lower))
+            entry["regret_vs_bound"] = s
+            if lmi is not None:
+                room = float(np.mean(lmi) - np.mean(lower))
+                entry["room_captured"] = float(np.mean(lmi) - np.mean(total)) / room if room > 0 else None
     return {
         "episodes": len(states),
         "seed": seed,
@@ -238,6 +312,9 @@ def markdown_table(doc: dict[str, Any]) -> str:
     pol = doc["policies"]
     head = ["policy", "total cost (mean ± std)", "95 % CI", "J_x", "J_e", "comm", "links on", "switches"]
     head += ["vs LMI (paired, 95 % CI of the difference)", "regret vs oracle"]
+    with_bound = any("regret_vs_bound" in e for e in pol.values())
+    if with_bound:
+        head += ["regret vs the free bound (95 % CI)", "room LMI → bound captured"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, e in pol.items():
         t = e["total"]
@@ -246,11 +323,18 @@ def markdown_table(doc: dict[str, Any]) -> str:
         vs_s = f"{100 * vs['relative']:+.2f} % {_ci(vs['ci95'], '+.1f')}" if vs and name != "lmi" else "-"
         rg_s = f"{rg['mean']:.1f} ({100 * rg['relative']:+.2f} %)" if rg else "-"
         ci_s = _ci(t["ci95"], ".1f")
-        lines.append(
+        row = (
             f"| {name} | {t['mean']:.1f} ± {t['std']:.1f} | {ci_s} "
             f"| {e['J_x']['mean']:.1f} | {e['J_e']['mean']:.2f} | {e['comm']['mean']:.1f} "
             f"| {e['links_mean']['mean']:.2f} | {e['switches']['mean']:.2f} | {vs_s} | {rg_s} |"
         )
+        if with_bound:
+            b = e["regret_vs_bound"]
+            ci = f" [{b['ci95'][0]:+.1f}, {b['ci95'][1]:+.1f}]" if b["ci95"] else ""
+            room = e.get("room_captured")
+            row += f" {b['mean']:+.1f} ({100 * b['relative']:+.2f} %){ci} | "
+            row += ("-" if room is None else f"{100 * room:.0f} %") + " |"
+        lines.append(row)
     return "\n".join(lines)
 
 
