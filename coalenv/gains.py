@@ -32,7 +32,7 @@ import numpy as np
 
 from .atomic import write_npz
 from .config import DESIGN_FIELDS, DESIGN_VERSION, DesignOptions, PlatoonConfig
-from .design import TopologyGains, design_all, transient_reason, verify_topology
+from .design import DesignFailure, TopologyGains, design_all, verify_topology
 from .errors import CacheWarning, ConfigTypeError, DesignError, GainTableError, UnknownNameError, VerificationError
 from .stagecache import checksum
 from .topology import n_links_on, n_topologies, paper_name
@@ -69,7 +69,8 @@ class GainTable:
 
     ``table[mask]`` is a `TopologyGains` (``Kx, Ku, L, P, Pz, beta, sigma``,
     ``status``, ``margins``); ``table.items()`` yields every topology that
-    passed; ``table.dropped`` maps each failed topology to its reason.
+    passed; ``table.dropped`` maps each failed topology to its reason (the
+    ``str()`` of its `coalenv.design.DesignFailure`, one line).
     """
 
     config: PlatoonConfig
@@ -372,15 +373,22 @@ def design_table(
 
     Stops if the all-links topology fails (Assumption 1).
     """
-    options = options or DesignOptions()
+    return _design(config, options or DesignOptions(), progress, stage_cache)[0]
+
+
+def _design(
+    config: PlatoonConfig, options: DesignOptions, progress: bool, stage_cache: str | Path | None
+) -> tuple[GainTable, dict[int, DesignFailure]]:
+    """`design_table` and the failures behind its ``dropped`` reasons."""
     t0 = time.perf_counter()
-    gains, dropped = design_all(config, options, progress=progress, cache=stage_cache)
+    gains, failures = design_all(config, options, progress=progress, cache=stage_cache)
     full = n_topologies(config) - 1
-    if full in dropped:
+    if full in failures:
         raise DesignError(
-            f"the topology with every link on (mask {full}) failed, so Assumption 1 cannot be met: {dropped[full]}"
+            f"the topology with every link on (mask {full}) failed, so Assumption 1 cannot be met: {failures[full]}"
         )
-    return GainTable(config, options, gains, dropped, time.perf_counter() - t0)
+    dropped = {m: str(f) for m, f in failures.items()}
+    return GainTable(config, options, gains, dropped, time.perf_counter() - t0), failures
 
 
 def design_gains(
@@ -417,12 +425,12 @@ def design_gains(
                     path.unlink(missing_ok=True)
                 except OSError:
                     pass
-        table = design_table(config, options, progress=progress, stage_cache=stage_cache_dir())
-        transient = {m: why for m, why in table.dropped.items() if transient_reason(why)}
+        table, failures = _design(config, options, progress, stage_cache_dir())
+        transient = {m: f for m, f in failures.items() if f.transient}
         if transient:  # the next call designs those topologies again instead of reading a degraded table
-            m, why = next(iter(transient.items()))
+            m, failure = next(iter(transient.items()))
             warnings.warn(
-                f"not caching the gain table {path}: topology {m} was dropped because the solver raised ({why})",
+                f"not caching the gain table {path}: topology {m} was dropped because the solver raised ({failure})",
                 CacheWarning,
                 stacklevel=2,
             )

@@ -10,16 +10,20 @@ from hypothesis import strategies as st
 from coalenv import DesignOptions, PlatoonConfig
 from coalenv.closedloop import closed_loop_matrix, masked_plant
 from coalenv.design import (
+    CHECK_FAILED,
     CONTROLLER_TOL,
     OBSERVER_TOL,
+    SOLVER_ERROR,
     DesignError,
+    DesignFailure,
     VerificationError,
     controller_matrices,
     design_all,
     design_topology,
+    partition_groups,
     verify_topology,
 )
-from coalenv.gains import design_table
+from coalenv.gains import cache_path, design_gains, design_table
 from coalenv.model import plant
 from coalenv.topology import masks, n_topologies
 
@@ -157,7 +161,7 @@ def test_solver_failure_drops_topologies_and_stops_at_assumption_1():
     opt = DesignOptions(processes=1, max_iter=1)
     gains, dropped = design_all(cfg, opt)
     assert not gains and set(dropped) == {0, 1}
-    assert all("solver status MaxIterations" in r for r in dropped.values())
+    assert all("solver status MaxIterations" in str(r) for r in dropped.values())
     with pytest.raises(DesignError, match="Assumption 1"):
         design_table(cfg, opt)
 
@@ -170,7 +174,100 @@ def test_missing_solver_is_reported(monkeypatch):
 
     monkeypatch.setattr(coalenv.lmi.Problem, "solve", boom)
     gains, dropped = design_all(PlatoonConfig(n_cars=2), SERIAL, topologies=[0])
-    assert "ImportError" in dropped[0] and "clarabel" in dropped[0]
+    assert "ImportError" in str(dropped[0]) and "clarabel" in str(dropped[0])
+
+
+# ------------------------------------------------------- typed failures
+def _observer_raising(monkeypatch, exc: BaseException, mask: int | None = None) -> None:
+    import coalenv.design.stages as stages
+
+    real = stages.design_observer
+
+    def observer(config, m, options):
+        if mask is None or m == mask:
+            raise exc
+        return real(config, m, options)
+
+    monkeypatch.setattr(stages, "design_observer", observer)
+
+
+@pytest.mark.parametrize(
+    "exc",
+    [ImportError("No module named 'clarabel'"), MemoryError("out of memory"), np.linalg.LinAlgError("Singular matrix")],
+)
+def test_a_solver_failure_is_a_transient_drop_naming_the_exception(monkeypatch, exc):
+    _observer_raising(monkeypatch, exc, mask=0)
+    gains, dropped = design_all(PlatoonConfig(n_cars=2), SERIAL)
+    assert list(gains) == [1] and list(dropped) == [0]
+    name = type(exc).__name__
+    assert dropped[0] == DesignFailure("observer", SOLVER_ERROR, f"{name}: {exc}")
+    assert dropped[0].transient
+    assert str(dropped[0]) == f"observer: solver error {name}: {exc}"
+
+
+@pytest.mark.parametrize("exc", [ZeroDivisionError("division by zero"), KeyError("K"), TypeError("bad argument")])
+def test_a_programming_error_propagates_out_of_the_design(monkeypatch, exc):
+    _observer_raising(monkeypatch, exc)
+    cfg = PlatoonConfig(n_cars=2)
+    with pytest.raises(type(exc)) as info:
+        design_topology(cfg, 0, SERIAL)
+    assert info.value is exc
+    with pytest.raises(type(exc)):
+        design_all(cfg, SERIAL)
+    with pytest.raises(type(exc)):
+        design_gains(cfg, SERIAL)
+    assert not cache_path(cfg, SERIAL).exists()  # nothing half-designed was cached
+
+
+def test_a_bug_in_the_analysis_builder_propagates_through_the_stage_cache(monkeypatch, tmp_path):
+    import coalenv.design.stages as stages
+
+    def broken(*args):
+        return 1 / 0
+
+    monkeypatch.setattr(stages, "design_analysis", broken)
+    with pytest.raises(ZeroDivisionError):
+        design_all(PlatoonConfig(n_cars=2), SERIAL, cache=tmp_path / "stages")
+
+
+def test_failures_are_typed_and_read_as_before():
+    """The reasons of a real design: the solver's own status, per stage; shared designs name their source."""
+    cfg = PlatoonConfig(n_cars=3, links=[(1, 2), (2, 3), (1, 3)])  # a cycle: several masks, one coalition
+    _, dropped = design_all(cfg, DesignOptions(processes=1, max_iter=1))
+    assert sorted(dropped) == list(range(8))
+    status = "MaxIterations (retry: MaxIterations) (retry with margin 0.001: MaxIterations (retry: MaxIterations))"
+    rep_of = {m: rep for rep, ms in partition_groups(cfg, range(8)).items() for m in ms}
+    assert sum(rep_of[m] != m for m in range(8)) == 3  # masks 5, 6, 7 share the design of mask 3
+    for m, f in dropped.items():
+        shared = None if rep_of[m] == m else rep_of[m]
+        assert f == DesignFailure("controller", status, "", shared)
+        assert not f.transient
+        suffix = "" if shared is None else f" (shared design of mask {shared})"
+        assert str(f) == f"controller: solver status {status}{suffix}"
+
+
+def test_a_refused_solution_names_the_check(monkeypatch):
+    import coalenv.design.stages as stages
+
+    real = stages.design_observer
+
+    def negative_sigma(config, m, options):
+        st, gain_l, beta, _, t = real(config, m, options)
+        return st, gain_l, beta, -1e-3, t
+
+    monkeypatch.setattr(stages, "design_observer", negative_sigma)
+    f = design_topology(PlatoonConfig(n_cars=2), 0, SERIAL)
+    assert f == DesignFailure("observer", CHECK_FAILED, "σ = -0.001 < 0 beyond round-off")
+    assert str(f) == "observer: σ = -0.001 < 0 beyond round-off" and not f.transient
+    monkeypatch.setattr(stages, "design_observer", real)
+
+    def unverifiable(config, g, structured_p=True):
+        raise VerificationError("analysis: closed loop unstable (spectral radius 1.000001)")
+
+    monkeypatch.setattr(stages, "verify_topology", unverifiable)
+    f = design_topology(PlatoonConfig(n_cars=2), 0, SERIAL)
+    assert f == DesignFailure("verification", CHECK_FAILED, "analysis: closed loop unstable (spectral radius 1.000001)")
+    assert str(f) == "verification: analysis: closed loop unstable (spectral radius 1.000001)"
 
 
 def test_parallel_design_equals_serial():
@@ -236,7 +333,7 @@ def test_raw_solver_gains_already_have_the_structure(mask):
 
 def test_observer_vertices_counts_and_full_enumeration(paper_table):
     """Only the nonzero columns of E enter; the reduced set certifies every full vertex."""
-    from coalenv.design import _observer_lmi, observer_data, observer_vertices
+    from coalenv.design import observer_data, observer_lmi, observer_vertices
 
     cfg = paper_table.config
     p = plant(cfg)
@@ -259,7 +356,7 @@ def test_observer_vertices_counts_and_full_enumeration(paper_table):
             w[cols] = np.array(signs) * bounds[cols]
             full.append(e_mat @ w)
         g = paper_table[mask]
-        mats = _observer_lmi(od.pbold, od.a_lam, od.pbold @ g.L, p.C, np.array(full), g.beta, g.sigma)
+        mats = observer_lmi(od.pbold, od.a_lam, od.pbold @ g.L, p.C, np.array(full), g.beta, g.sigma)
         assert min(np.linalg.eigvalsh(m)[0] for m in mats) > -1e-9
         assert np.all(np.abs(omega[:, [i for i in range(bounds.size) if i not in cols]]) == 0)
 

@@ -9,16 +9,16 @@ from coalenv import DesignOptions, PlatoonConfig
 from coalenv.config import ConfigError
 from coalenv.design import (
     OBSERVER_TOL,
-    _observer_lmi,
-    _rel_min_eig,
     design_all,
     design_analysis,
     design_observer,
     design_topology,
     observer_blocks,
     observer_data,
+    observer_lmi,
     observer_margin,
     partition_groups,
+    rel_min_eig,
     verify_topology,
 )
 from coalenv.gains import GainTable, design_table
@@ -56,8 +56,8 @@ def test_observer_margin_agrees_with_the_joint_vertex_check(paper_table):
         od = observer_data(cfg, mask)
 
         def joint(sigma, g=g, od=od):
-            ms = _observer_lmi(od.pbold, od.a_lam, od.pbold @ g.L, c, od.e_omega, g.beta, sigma)
-            return min(_rel_min_eig(m) for m in ms)
+            ms = observer_lmi(od.pbold, od.a_lam, od.pbold @ g.L, c, od.e_omega, g.beta, sigma)
+            return min(rel_min_eig(m) for m in ms)
 
         assert observer_margin(cfg, mask, g.L, g.beta, g.sigma) >= -OBSERVER_TOL
         assert joint(g.sigma) >= -OBSERVER_TOL
@@ -156,19 +156,19 @@ def test_isolated_cars_are_allowed_and_duplicates_rejected():
 
 
 def test_a_failing_topology_never_stops_the_others(monkeypatch):
-    import coalenv.design as design
+    import coalenv.design.stages as stages
 
-    real = design.design_observer
+    real = stages.design_observer
 
     def flaky(config, mask, options):
         if mask == 2:
-            raise RuntimeError("injected solver crash")
+            raise np.linalg.LinAlgError("injected solver crash")
         return real(config, mask, options)
 
-    monkeypatch.setattr(design, "design_observer", flaky)
+    monkeypatch.setattr(stages, "design_observer", flaky)
     gains, dropped = design_all(PlatoonConfig(n_cars=3), SERIAL)
     assert sorted(gains) == [0, 1, 3] and list(dropped) == [2]
-    assert "injected solver crash" in dropped[2] and dropped[2].startswith("observer:")
+    assert "injected solver crash" in str(dropped[2]) and str(dropped[2]).startswith("observer:")
 
 
 @pytest.mark.parametrize("n_cars", [5, 10])
@@ -192,8 +192,8 @@ def test_observer_check_tolerates_a_nearly_singular_all_links_block(paper_table)
     ac = od.a_lam - g.L @ plant(cfg).C
     beta_crit = float(sl.eigh(ac.T @ od.pbold @ ac, od.pbold, eigvals_only=True)[-1])
     for beta, ok in ((beta_crit - 1e-11, True), (beta_crit - 1e-3, False)):
-        ms = _observer_lmi(od.pbold, od.a_lam, od.pbold @ g.L, plant(cfg).C, od.e_omega, beta, g.sigma)
-        joint = min(_rel_min_eig(m) for m in ms)
+        ms = observer_lmi(od.pbold, od.a_lam, od.pbold @ g.L, plant(cfg).C, od.e_omega, beta, g.sigma)
+        joint = min(rel_min_eig(m) for m in ms)
         block = observer_margin(cfg, full, g.L, beta, g.sigma)
         assert (joint >= -OBSERVER_TOL) == ok and (block >= -OBSERVER_TOL) == ok, (beta, joint, block)
 

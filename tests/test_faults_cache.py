@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import coalenv
-import coalenv.design
+import coalenv.design.stages
 from coalenv import DesignOptions, PlatoonConfig
 from coalenv.closedloop import closed_loop_matrix, masked_plant
 from coalenv.design import analysis_key, controller_key, observer_key
@@ -266,14 +266,14 @@ def test_a_parallel_design_reports_the_healed_entry_in_the_caller(clean):
 
 # ------------------------------------------------------- real drops stay drops
 def _observer_fails_for(mask: int, monkeypatch) -> None:
-    real = coalenv.design.design_observer
+    real = coalenv.design.stages.design_observer
 
     def observer(config, m, options):
         if m == mask:
             return "PrimalInfeasible", None, np.nan, np.nan, 0.0
         return real(config, m, options)
 
-    monkeypatch.setattr(coalenv.design, "design_observer", observer)
+    monkeypatch.setattr(coalenv.design.stages, "design_observer", observer)
 
 
 def test_a_real_failure_is_still_dropped_with_its_reason_and_blames_no_cache(monkeypatch, clean):
@@ -293,19 +293,19 @@ def test_a_real_failure_of_the_all_links_topology_is_still_a_design_error(monkey
 
 
 def test_a_table_with_a_solver_crash_is_not_cached(monkeypatch, clean):
-    real = coalenv.design.design_observer
+    real = coalenv.design.stages.design_observer
 
     def crashing(config, m, options):
         if m == ORDINARY:
             raise MemoryError("solver ran out of memory")
         return real(config, m, options)
 
-    monkeypatch.setattr(coalenv.design, "design_observer", crashing)
+    monkeypatch.setattr(coalenv.design.stages, "design_observer", crashing)
     with pytest.warns(CacheWarning, match="not caching the gain table .*solver raised"):
         table = design_gains(SMALL, SERIAL)
     assert ORDINARY in table.dropped and "MemoryError" in table.dropped[ORDINARY]
     assert not cache_path(SMALL, SERIAL).exists()
-    monkeypatch.setattr(coalenv.design, "design_observer", real)
+    monkeypatch.setattr(coalenv.design.stages, "design_observer", real)
     assert_same_table(assert_no_cache_warning(lambda: design_gains(SMALL, SERIAL)), clean)
     assert cache_path(SMALL, SERIAL).exists()
 
