@@ -77,7 +77,6 @@ class Problem:
     """Minimise ``c·v`` subject to LMIs and scalar inequalities (Clarabel)."""
 
     n_vars: int = 0
-    _blocks: list[tuple[str, object]] = field(default_factory=list)
     _frozen: bool = False
     _psd: list[Affine] = field(default_factory=list)
     _nonneg: list[Affine] = field(default_factory=list)
@@ -179,7 +178,7 @@ class Problem:
             tries.append(res.status)
             total += res.time
         status = tries[0] + "".join(f" (retry: {t})" for t in tries[1:])
-        return SolveResult(status=status, x=res.x, time=total, iterations=res.iterations)
+        return SolveResult(status=status, x=res.x, time=total, iterations=res.iterations, ok=res.ok)
 
     def _solve_once(self, tol: float, max_iter: int, overrides: dict) -> SolveResult:
         import clarabel
@@ -225,11 +224,11 @@ class Problem:
             if type(exc).__name__ != "PanicException":
                 raise
             why = " ".join(str(exc).split())
-            return SolveResult(f"SolverPanic ({why})", np.full(nv, np.nan), time.perf_counter() - t0, 0)
+            return SolveResult(f"SolverPanic ({why})", np.full(nv, np.nan), time.perf_counter() - t0, 0, ok=False)
         elapsed = time.perf_counter() - t0
         status = str(sol.status)
         x = np.array(sol.x, dtype=float)
-        return SolveResult(status=status, x=x, time=elapsed, iterations=int(sol.iterations))
+        return SolveResult(status, x, elapsed, int(sol.iterations), ok=status_ok(status))
 
 
 #: Clarabel settings used for every design solve (measured, docs/choices.md):
@@ -302,15 +301,14 @@ ACCEPTED_STATUSES = ("Solved", "AlmostSolved")
 
 @dataclass(frozen=True)
 class SolveResult:
+    """A solve's outcome: ``status`` records every try (``"NumericalError (retry: Solved)"``);
+    ``ok`` is whether `status_ok` accepts the last one, whose solution ``x`` is."""
+
     status: str
     x: np.ndarray
     time: float
     iterations: int
-
-    @property
-    def ok(self) -> bool:
-        """Whether the last try's status is accepted (see `status_ok`)."""
-        return status_ok(self.status.rsplit("(retry: ", 1)[-1].rstrip(")"))
+    ok: bool
 
 
 def status_ok(status: str) -> bool:

@@ -31,8 +31,6 @@ import numpy as np
 from .atomic import write_npz
 from .errors import CacheWarning
 
-STAGES = ("controller", "observer", "analysis")
-
 
 def digest(*parts: object) -> str:
     """A stable hash of numbers, arrays, strings and JSON-able mappings."""

@@ -1,3 +1,5 @@
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -56,3 +58,48 @@ def test_infeasible_status_is_not_ok():
     res = prob.solve()
     assert not res.ok and "Infeasible" in res.status
     assert status_ok("Solved") and status_ok("AlmostSolved") and not status_ok("MaxIterations")
+
+
+class _FakeSolver:
+    """Stands in for clarabel.DefaultSolver: one scripted outcome per try (a status, or an exception)."""
+
+    script: list = []
+
+    def __init__(self, p, q, a, b, cones, settings) -> None:
+        self.n = q.size
+
+    def solve(self):
+        outcome = _FakeSolver.script.pop(0)
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return SimpleNamespace(status=outcome, x=np.ones(self.n), iterations=3)
+
+
+class PanicException(BaseException):
+    """Named as pyo3's exception for a Rust panic, which `Problem.solve` turns into a status."""
+
+
+def _scripted_solve(monkeypatch, script):
+    import clarabel
+
+    monkeypatch.setattr(clarabel, "DefaultSolver", _FakeSolver)
+    monkeypatch.setattr(_FakeSolver, "script", list(script))
+    prob = Problem()
+    t = prob.scalar()
+    prob.nonneg(t.expr())
+    prob.minimize(t.expr())
+    return prob.solve()
+
+
+def test_ok_is_the_last_tries_verdict_not_read_back_from_the_status(monkeypatch):
+    res = _scripted_solve(monkeypatch, ["NumericalError", "Solved"])
+    assert res.ok and res.status == "NumericalError (retry: Solved)" and res.iterations == 3
+    res = _scripted_solve(monkeypatch, ["Solved"])
+    assert res.ok and res.status == "Solved"
+    # a panic whose message reads like an accepted retry is still a failure
+    panic = PanicException("index out of bounds (retry: Solved)")
+    res = _scripted_solve(monkeypatch, [panic, panic])
+    assert res.status == (
+        "SolverPanic (index out of bounds (retry: Solved)) (retry: SolverPanic (index out of bounds (retry: Solved)))"
+    )
+    assert not res.ok and np.all(np.isnan(res.x))
