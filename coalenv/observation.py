@@ -36,6 +36,16 @@ U_SCALE = 2.0**-3
 RHO_SCALE = 2.0**-8
 
 
+def consecutive_slices(fields: list[tuple[str, int]]) -> dict[str, slice]:
+    """``{name: slice}`` of fields of the given lengths laid one after another from 0."""
+    out = {}
+    i = 0
+    for name, k in fields:
+        out[name] = slice(i, i + k)
+        i += k
+    return out
+
+
 @dataclass(frozen=True)
 class ObservationLayout:
     """Slices and scales of the flat observation vector."""
@@ -56,12 +66,7 @@ class ObservationLayout:
         if self.privileged:
             fields.append(("x", nx))
         fields += [("rho", 1), ("log_rho", 1), ("time", 1), ("topology", nl)]
-        out = {}
-        i = 0
-        for name, k in fields:
-            out[name] = slice(i, i + k)
-            i += k
-        return out
+        return consecutive_slices(fields)
 
     @property
     def size(self) -> int:
@@ -112,3 +117,40 @@ class ObservationLayout:
             "topology": (bits * weights).sum(axis=-1),
             "k": np.rint(obs[..., s["time"].start] * self.horizon_steps).astype(np.int64),
         }
+
+
+@dataclass(frozen=True)
+class CarObservationLayout:
+    """Slices of one car's observation in the PettingZoo env (`coalenv.parallel`).
+
+    ``own`` and every car's block of ``coalition`` hold ``x̂_j · 2^-2`` (3
+    entries) then ``u_j · 2^-3``; ``rho``, ``log_rho`` and ``time`` are
+    scaled as in `ObservationLayout` and lie next to each other
+    (``scalars``); ``members`` and ``id`` have one entry per car and
+    ``links`` one per own link, padded to ``max_degree``.
+    """
+
+    n_cars: int
+    max_degree: int
+
+    @property
+    def slices(self) -> dict[str, slice]:
+        n = self.n_cars
+        fields = [("own", 4), ("rho", 1), ("log_rho", 1), ("time", 1), ("coalition", 4 * n)]
+        fields += [("members", n), ("id", n), ("links", self.max_degree)]
+        return consecutive_slices(fields)
+
+    @property
+    def size(self) -> int:
+        return self.slices["links"].stop
+
+    @property
+    def scalars(self) -> slice:
+        """``rho``, ``log_rho`` and ``time`` together."""
+        s = self.slices
+        return slice(s["rho"].start, s["time"].stop)
+
+    def car_block(self, j: int) -> slice:
+        """``x̂_j, u_j`` of car ``j`` (0-based) in ``coalition``."""
+        start = self.slices["coalition"].start + 4 * j
+        return slice(start, start + 4)

@@ -31,7 +31,7 @@ from .episode import (
 )
 from .errors import ActionError, ConfigError, NeedsResetError, UnknownNameError
 from .gains import GainTable
-from .observation import RHO_SCALE, U_SCALE, X_SCALE
+from .observation import RHO_SCALE, U_SCALE, X_SCALE, CarObservationLayout
 from .validate import choice, mapping, shown
 from .validate import seed as check_seed
 
@@ -171,8 +171,10 @@ class PlatoonParallelEnv(ParallelEnv):
         cfg = self.config
         n, nx, nu = cfg.n_cars, cfg.n_x, cfg.n_u
         nxi = 2 * nx + nu
-        d = 4 + 3 + 4 * n + n + n + self.max_degree
-        self.obs_size = d
+        lay = CarObservationLayout(n, self.max_degree)
+        sl = lay.slices
+        d = self.obs_size = lay.size
+        self._scalars = lay.scalars
         m_all = self.n_topologies
         maps = np.zeros((m_all, nxi, n * d))
         const = np.zeros((m_all, n, d))
@@ -182,36 +184,35 @@ class PlatoonParallelEnv(ParallelEnv):
             for i in range(n):
                 base = i * d
 
-                def put_car(j: int, col0: int, i_base: int = base, mask: int = mask) -> None:
+                def put_car(j: int, block: slice, i_base: int = base, mask: int = mask) -> None:
+                    col0 = i_base + block.start
                     for s in range(3):  # x̂_j = x_j + e_j
-                        maps[mask, 3 * j + s, i_base + col0 + s] = X_SCALE
-                        maps[mask, nx + nu + 3 * j + s, i_base + col0 + s] = X_SCALE
-                    maps[mask, nx + j, i_base + col0 + 3] = U_SCALE
+                        maps[mask, 3 * j + s, col0 + s] = X_SCALE
+                        maps[mask, nx + nu + 3 * j + s, col0 + s] = X_SCALE
+                    maps[mask, nx + j, col0 + 3] = U_SCALE
 
-                put_car(i, 0)
+                put_car(i, sl["own"])
                 for j in range(n):
                     if lab[j] == lab[i]:
-                        put_car(j, 7 + 4 * j)
-                        const[mask, i, 7 + 4 * n + j] = 1.0
-                const[mask, i, 7 + 5 * n + i] = 1.0
+                        put_car(j, lay.car_block(j))
+                        const[mask, i, sl["members"].start + j] = 1.0
+                const[mask, i, sl["id"].start + i] = 1.0
                 for slot, k in enumerate(self._own_links[i]):
-                    const[mask, i, 7 + 6 * n + slot] = float(mask >> k & 1)
+                    const[mask, i, sl["links"].start + slot] = float(mask >> k & 1)
         self._maps = maps
         self._const = const
         b = self.options.diverge_bound
         low = np.zeros(d)
         high = np.ones(d)
-        xs = [*range(0, 3), *range(7, 7 + 4 * n)]
-        for c in xs:
-            is_u = (c == 3) or (c >= 7 and (c - 7) % 4 == 3)
-            lim = b * U_SCALE if is_u else 2 * b * X_SCALE
-            low[c], high[c] = -lim, lim
-        low[3], high[3] = -b * U_SCALE, b * U_SCALE
+        for block in [sl["own"], *(lay.car_block(j) for j in range(n))]:
+            x_cols, u_col = slice(block.start, block.start + 3), block.start + 3
+            low[x_cols], high[x_cols] = -2 * b * X_SCALE, 2 * b * X_SCALE
+            low[u_col], high[u_col] = -b * U_SCALE, b * U_SCALE
         box = self._global.observation_space
-        sl = self._global.observation_layout.slices
-        low[4], high[4] = box.low[sl["rho"]][0], box.high[sl["rho"]][0]
-        low[5], high[5] = box.low[sl["log_rho"]][0], box.high[sl["log_rho"]][0]
-        high[6] = box.high[sl["time"]][0]
+        g_sl = self._global.observation_layout.slices
+        for name in ("rho", "log_rho"):
+            low[sl[name]], high[sl[name]] = box.low[g_sl[name]][0], box.high[g_sl[name]][0]
+        high[sl["time"]] = box.high[g_sl["time"]][0]
         self._obs_low, self._obs_high = low, high
 
     # ------------------------------------------------------------- helpers
@@ -219,7 +220,7 @@ class PlatoonParallelEnv(ParallelEnv):
         """Every car's observation from the readout ``ξ @ maps[mask]`` of the state with ``ρ`` and step ``k``."""
         o = linear.reshape(self._n_cars, self.obs_size)
         o += self._const[mask]
-        o[:, 4:7] = (rho * RHO_SCALE, math.log(rho + 1e-12) / 16.0, k / self.horizon_steps)
+        o[:, self._scalars] = (rho * RHO_SCALE, math.log(rho + 1e-12) / 16.0, k / self.horizon_steps)
         return dict(zip(self.possible_agents, o))
 
     def topology_of(self, actions: dict[str, Any]) -> int:

@@ -8,7 +8,9 @@ over one period, the link cost and every car's coalition.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -31,9 +33,6 @@ def leader_input_column(config: PlatoonConfig) -> np.ndarray:
     m[:nx, :nx] = ac
     m[:nx, nx] = b0c
     return expm(m * config.ts)[:nx, nx].copy()
-
-
-_MODELS: dict[tuple, EnvModel] = {}
 
 
 @dataclass
@@ -70,21 +69,7 @@ class EnvModel:
 
         The model is read-only after it is built, so sharing it is safe.
         """
-        import hashlib
-
-        h = hashlib.sha256()
-        for mask, g in table.items():  # the gains themselves: a tampered table is another model
-            h.update(mask.to_bytes(4, "little"))
-            for arr in (g.Kx, g.Ku, g.L):
-                h.update(np.ascontiguousarray(arr).tobytes())
-            h.update(np.array([g.beta, g.sigma]).tobytes())
-        key = (h.hexdigest(), table.config)
-        model = _MODELS.get(key)
-        if model is None:
-            if len(_MODELS) >= 16:
-                _MODELS.pop(next(iter(_MODELS)))
-            model = _MODELS[key] = cls.build(table)
-        return model
+        return _model_for(_TableKey(table))
 
     @classmethod
     def build(cls, table: GainTable) -> EnvModel:
@@ -160,3 +145,30 @@ class EnvModel:
     @property
     def n_xi(self) -> int:
         return self.amat.shape[1]
+
+
+class _TableKey:
+    """A gain table as a cache key: equal for tables with the same gains and config."""
+
+    __slots__ = ("table", "key")
+
+    def __init__(self, table: GainTable) -> None:
+        h = hashlib.sha256()
+        for mask, g in table.items():  # the gains themselves: a tampered table is another model
+            h.update(mask.to_bytes(4, "little"))
+            for arr in (g.Kx, g.Ku, g.L):
+                h.update(np.ascontiguousarray(arr).tobytes())
+            h.update(np.array([g.beta, g.sigma]).tobytes())
+        self.table = table
+        self.key = (h.hexdigest(), table.config)
+
+    def __hash__(self) -> int:
+        return hash(self.key)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _TableKey) and self.key == other.key
+
+
+@lru_cache(maxsize=16)
+def _model_for(key: _TableKey) -> EnvModel:
+    return EnvModel.build(key.table)

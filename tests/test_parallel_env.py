@@ -1,3 +1,4 @@
+import math
 import warnings
 
 import numpy as np
@@ -75,6 +76,56 @@ def test_observation_content_follows_the_coalition():
     assert env.observation_space("car_1") is env.observation_space("car_1")
     for a in env.possible_agents:
         assert env.observation_space(a).contains(obs[a])
+
+
+def test_the_car_layout_names_the_documented_columns():
+    """The slices of `CarObservationLayout` are the columns of the table in the env's docstring."""
+    from coalenv.observation import RHO_SCALE, U_SCALE, X_SCALE, CarObservationLayout
+
+    n, d = 4, 2
+    lay = CarObservationLayout(n, d)
+    assert lay.slices == {
+        "own": slice(0, 4),
+        "rho": slice(4, 5),
+        "log_rho": slice(5, 6),
+        "time": slice(6, 7),
+        "coalition": slice(7, 7 + 4 * n),
+        "members": slice(7 + 4 * n, 7 + 5 * n),
+        "id": slice(7 + 5 * n, 7 + 6 * n),
+        "links": slice(7 + 6 * n, 7 + 6 * n + d),
+    }
+    assert lay.scalars == slice(4, 7) and [lay.car_block(j) for j in (0, 3)] == [slice(7, 11), slice(19, 23)]
+    env = coalenv.parallel_env()
+    assert env.obs_size == lay.size == 33
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        obs, _, _, _, infos = env.step({a: np.array([1, 0]) for a in env.agents})
+    rho, k = float(env.core.rho[0]), int(env.core.k[0])
+    scalars = [rho * RHO_SCALE, math.log(rho + 1e-12) / 16.0, k / env.horizon_steps]
+    for i, a in enumerate(env.possible_agents):
+        o = obs[a]
+        np.testing.assert_array_equal(o[lay.scalars], scalars)
+        np.testing.assert_array_equal(o[lay.slices["own"]], o[lay.car_block(i)])  # a car is in its coalition
+        np.testing.assert_array_equal(o[lay.slices["id"]], np.eye(n)[i])
+    box = env.observation_space("car_1")
+    assert box.low[lay.slices["time"]] == 0 and box.high[lay.slices["time"]] == 1
+    b = env.options.diverge_bound
+    for block in (lay.slices["own"], lay.car_block(2)):
+        np.testing.assert_array_equal(box.high[block], [2 * b * X_SCALE] * 3 + [b * U_SCALE])
+        np.testing.assert_array_equal(box.low[block], -box.high[block])
+
+
+def test_envs_with_the_same_gains_share_one_model(paper_table):
+    import dataclasses
+
+    a, b = coalenv.parallel_env(), coalenv.parallel_env(gain_table=paper_table)
+    assert a.model is b.model
+    g = paper_table[1]
+    tampered = dataclasses.replace(paper_table, gains={**paper_table.gains, 1: dataclasses.replace(g, Kx=1.01 * g.Kx)})
+    c = coalenv.parallel_env(gain_table=tampered)
+    assert c.model is not a.model
+    np.testing.assert_array_equal(c.model.amat[0], a.model.amat[0])  # the other topologies are as before
+    assert not np.array_equal(c.model.amat[1], a.model.amat[1])
 
 
 def test_episode_ends_for_all_agents():
