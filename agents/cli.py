@@ -11,32 +11,21 @@ from .common import ALGOS, ENV_IDS
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    import inspect
+
     from coalenv.atomic import check_output_file, write_json
 
     from .common import check_name
     from .train import train
 
     check_name("algorithm", args.algo, ALGOS)
-    if args.env is not None:
-        check_name("env", args.env, ENV_IDS)
+    if args.env_id is not None:
+        check_name("env", args.env_id, ENV_IDS)
     if args.json:
         check_output_file(args.json, ".json", "--json")  # before training, not after
-    path = train(
-        args.algo,
-        args.env,
-        args.timesteps,
-        args.seed,
-        args.out,
-        n_envs=args.n_envs,
-        config=args.config,
-        hyperparams=args.hyperparams,
-        resume=args.resume,
-        progress=not args.no_progress,
-        eval_freq=args.eval_freq,
-        checkpoint_freq=args.checkpoint_freq,
-        argv=["coalenv", *sys.argv[1:]] if argv_is_cli() else None,
-        empty_buffer=args.empty_buffer,
-    )
+    # the options are named after train()'s parameters; an option not given keeps train()'s default
+    given = {name: getattr(args, name) for name in inspect.signature(train).parameters if hasattr(args, name)}
+    path = train(**given, argv=["coalenv", *sys.argv[1:]] if argv_is_cli() else None)
     print(f"wrote {path}")
     if args.json:
         import json
@@ -85,21 +74,27 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("train", help="train a Stable-Baselines3 switcher (RL extra)")
+    keep = argparse.SUPPRESS  # not given: train()'s own default
     t.add_argument("--algo", required=True, help=f"one of {', '.join(ALGOS)}")
-    t.add_argument("--env", help=f"one of {', '.join(ENV_IDS)} (default: the config's env_id, else Platoon-v0)")
-    t.add_argument("--config", help="run config .yml/.json: {platoon: PlatoonConfig fields, env: EnvOptions fields}")
+    t.add_argument(
+        "--env", dest="env_id", help=f"one of {', '.join(ENV_IDS)} (default: the config's env_id, else Platoon-v0)"
+    )
+    t.add_argument(
+        "--config", default=keep, help="run config .yml/.json: {platoon: PlatoonConfig fields, env: EnvOptions fields}"
+    )
     t.add_argument("--timesteps", type=int, required=True, help="total env steps (decisions)")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--n-envs", type=int, help="parallel envs (default: from the hyperparameters)")
-    t.add_argument("--hyperparams", help="yaml keyed by env id (default agents/hyperparams/ALGO.yml)")
+    t.add_argument("--n-envs", type=int, default=keep, help="parallel envs (default: from the hyperparameters)")
+    t.add_argument("--hyperparams", default=keep, help="yaml keyed by env id (default agents/hyperparams/ALGO.yml)")
     t.add_argument("--out", required=True, help="run folder: model, checkpoints, logs, config.yml, args.yml")
-    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
-    t.add_argument("--eval-freq", type=int, default=20_000, help="env steps between validation runs")
-    t.add_argument("--checkpoint-freq", type=int, default=20_000, help="env steps between checkpoints")
-    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--resume", action="store_true", default=keep, help="continue from the last checkpoint in --out")
+    t.add_argument("--eval-freq", type=int, default=keep, help="env steps between validation runs")
+    t.add_argument("--checkpoint-freq", type=int, default=keep, help="env steps between checkpoints")
+    t.add_argument("--no-progress", dest="progress", action="store_false", default=keep, help="no progress bar")
     t.add_argument(
         "--empty-buffer",
         action="store_true",
+        default=keep,
         help="with --resume: let an off-policy (DQN) run whose replay buffer file is missing resume with an empty one",
     )
     t.add_argument("--json", help="write a summary (steps, time, validation curve) to this .json")

@@ -118,14 +118,19 @@ def replay_buffer_path(ckpt: Path) -> Path:
 
 
 def checkpoint_steps(ckpt: Path) -> int:
-    """``num_timesteps`` stored in a checkpoint; `CheckpointError` naming the file when it cannot be read."""
-    import json
-    import zipfile
+    """``num_timesteps`` stored in a checkpoint; `CheckpointError` naming the file when it cannot be read.
+
+    Read with Stable-Baselines3's own reader of its archives (`load_from_zip_file`).
+    """
+    import pickle
+
+    from stable_baselines3.common.save_util import load_from_zip_file
 
     try:
-        with zipfile.ZipFile(ckpt) as z:
-            steps = json.loads(z.read("data"))["num_timesteps"]
-    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile, zlib.error) as exc:
+        data, _, _ = load_from_zip_file(ckpt, device="cpu")
+        steps = (data or {})["num_timesteps"]
+    # a damaged archive fails in zip, json or torch code (SB3 turns a bad zip into ValueError)
+    except (OSError, EOFError, KeyError, ValueError, RuntimeError, pickle.UnpicklingError, zlib.error) as exc:
         raise CheckpointError(f"{ckpt}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise CheckpointError(f"{ckpt}: num_timesteps: expected an integer >= 0 but found {steps!r}")

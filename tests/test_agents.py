@@ -218,3 +218,46 @@ def test_hyperparameter_files_update_the_shipped_values(tmp_path):
     hp.write_text("coalenv/Platoon-v0: [1,")
     with pytest.raises(ValueError, match="not valid YAML"):
         load_hyperparams("ppo", "coalenv/Platoon-v0", hp)
+
+
+def test_the_train_command_passes_train_its_own_parameters(tmp_path, monkeypatch):
+    """Every option of `coalenv train` is one of train()'s parameters; an option not given keeps train()'s default."""
+    import functools
+    import inspect
+
+    import agents.train
+
+    real = agents.train.train
+    calls = []
+
+    @functools.wraps(real)
+    def record(*args, **kwargs):
+        calls.append(dict(inspect.signature(real).bind(*args, **kwargs).arguments))
+        return tmp_path / "model.zip"
+
+    monkeypatch.setattr(agents.train, "train", record)
+    out = str(tmp_path / "r")
+    base = ["train", "--algo", "ppo", "--timesteps", "64", "--out", out]
+    assert main(base) == 0
+    assert calls[-1] == {"algo": "ppo", "env_id": None, "timesteps": 64, "seed": 0, "out": out, "argv": None}
+    every = ["--env", "coalenv/PlatoonShielded-v0", "--seed", "3", "--n-envs", "2", "--config", "c.yml"]
+    every += ["--hyperparams", "h.yml", "--resume", "--eval-freq", "7", "--checkpoint-freq", "9"]
+    every += ["--no-progress", "--empty-buffer"]
+    assert main(base + every) == 0
+    assert calls[-1] == {
+        "algo": "ppo",
+        "env_id": "coalenv/PlatoonShielded-v0",
+        "timesteps": 64,
+        "seed": 3,
+        "out": out,
+        "n_envs": 2,
+        "config": "c.yml",
+        "hyperparams": "h.yml",
+        "resume": True,
+        "progress": False,
+        "eval_freq": 7,
+        "checkpoint_freq": 9,
+        "argv": None,
+        "empty_buffer": True,
+    }
+    assert set(calls[-1]) == set(inspect.signature(real).parameters)  # the command reaches every parameter
