@@ -1,4 +1,4 @@
-"""Train learned switchers for several seeds and compare them with the classical policies (issue 4).
+"""Train learned switchers for several seeds and compare them with the classical policies.
 
 Usage:
     python benchmarks/compare_policies.py [--seeds 0 1 2] [--timesteps 300000] [--episodes 100]
@@ -107,7 +107,7 @@ def main() -> None:
         key = f"{i['algo']} on {i['env'].split('/')[1]}"
         groups.setdefault(key, []).append(label)
     lines = [
-        "# Learned switchers against the LMI switcher (issue 4)",
+        "# Learned switchers against the LMI switcher",
         "",
         f"Command: `python benchmarks/compare_policies.py --seeds {' '.join(map(str, args.seeds))} "
         f"--timesteps {args.timesteps} --shielded-timesteps {args.shielded_timesteps} "

@@ -3,7 +3,7 @@
 Usage: python benchmarks/design_speed.py [--repeats 3] [--skip-cvxpy]
 
 Prints every measurement with its median and writes
-benchmarks/results/design_speed.md.  Targets (issue 2): fresh design of all 8
+benchmarks/results/design_speed.md.  Targets: fresh design of all 8
 topologies <= 10 s wall, table load <= 50 ms, one LMISwitcher decision over
 all 8 topologies <= 1 ms, `coalenv reproduce` end to end <= 15 s.
 """
@@ -137,7 +137,7 @@ def main() -> None:
     out = ROOT / "benchmarks" / "results" / "design_speed.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     lines = [
-        "# Design speed (issue 2)",
+        "# Design speed",
         "",
         f"Command: `python benchmarks/design_speed.py --repeats {args.repeats}`"
         + (" --skip-cvxpy" if args.skip_cvxpy else ""),

@@ -7,7 +7,8 @@ topology Λ is ``ξ(k+1) = 𝔸_Λ ξ(k)`` where
            [K_x,      K_u,      K_x        ],
            [A_Λ - A,  B_Λ - B,  A_Λ - L_Λ C]]
 
-(SPEC §2: the observer LMI's minus sign).  The stage cost is
+with the minus sign of the paper's observer LMI ``𝐏A_Λ - 𝐘C`` (its
+eq. (ControlledSys) prints ``A_Λ + L_Λ C``).  The stage cost is
 ``ℓ = xᵀQ_x x + uᵀR u + eᵀQ_e e``; ``J_x`` is its first two terms and
 ``J_e`` the last.  Two paths are offered: `simulate_steps` runs the
 observer and controller step by step as the cars would, and

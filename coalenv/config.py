@@ -1,7 +1,7 @@
 """Validated, frozen configuration of a platoon and of the gain design.
 
 `PlatoonConfig` fixes the plant, the cost, the communication graph and the
-observer set-up (SPEC section 2).  `DesignOptions` fixes how the LMIs are
+observer set-up (the model of the paper's section 6).  `DesignOptions` fixes how the LMIs are
 solved.  Both are frozen dataclasses; every field is checked in
 ``__post_init__`` (by `coalenv.validate`) and a bad value raises `ConfigError`
 (a ``ValueError``; `ConfigTypeError` for a value of the wrong kind) naming the
@@ -231,7 +231,7 @@ class DesignOptions:
     """How the three LMI problems of every topology are solved and checked."""
 
     scale: float = 1000.0
-    """Design with Q/scale and multiply the certificates back (SPEC §4)."""
+    """Design with Q/scale and multiply the certificates back (docs/choices.md, "Solver and scaling")."""
     epsilon: float = 0.01
     """Weight ε of β in the observer objective σ + ε β."""
     analysis_margin: float = 1e-3

@@ -15,7 +15,7 @@ box vertices.  Writing ``x = x̂ + D s`` with signs ``s ∈ {±1}^(3N)``,
 
 and splitting ``s = [s1; s2]`` the value is ``c + t1[a] + t2[b] + C[a, b]``
 with two small tables and one cross table ``C = 2 S1 H12 S2ᵀ``: exact, with
-``2^(n/2)`` rows instead of ``2^n`` (SPEC §3).
+``2^(n/2)`` rows instead of ``2^n``.
 
 The box has ``2^(3N)`` vertices, so beyond N = 6 (`MAX_BOX_STATES`) the
 rule can instead take the exact maximum over the ellipsoid itself
