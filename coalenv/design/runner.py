@@ -14,11 +14,8 @@ import dataclasses
 import multiprocessing as mp
 import warnings
 from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-
-from tqdm import tqdm
+from typing import TYPE_CHECKING
 
 from ..config import DesignOptions, PlatoonConfig
 from ..stagecache import StageCache
@@ -26,6 +23,9 @@ from ..threads import one_thread_per_child
 from ..topology import check_mask, coalition_labels, coalitions, n_topologies
 from .result import DesignFailure, TopologyGains
 from .stages import design_topology
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 #: A job for one worker: the config and solver options as dicts, the mask, the cache directory.
 _Job = tuple[dict, dict, int, str | None]
@@ -73,6 +73,8 @@ def design_all(
         raise SystemExit(1)
     results = None
     if parallel:
+        from concurrent.futures.process import BrokenProcessPool  # imported here: `import coalenv` stays light
+
         try:
             results = _run_parallel(jobs, min(options.processes, len(jobs)), progress)
         except BrokenProcessPool:
@@ -134,6 +136,8 @@ def _importing_main_in_a_worker() -> bool:
 
 
 def _run_parallel(jobs: list[_Job], processes: int, progress: bool):
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
     out = []
     with one_thread_per_child(), _progress_bar(len(jobs), progress) as bar:
         with ProcessPoolExecutor(max_workers=processes, mp_context=mp.get_context("spawn")) as ex:
@@ -148,4 +152,6 @@ def _run_parallel(jobs: list[_Job], processes: int, progress: bool):
 
 
 def _progress_bar(total: int, enabled: bool) -> tqdm:
+    from tqdm import tqdm
+
     return tqdm(total=total, desc="designing topologies", unit="topology", disable=not enabled)
