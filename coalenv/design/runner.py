@@ -142,12 +142,17 @@ def _run_parallel(jobs: list[_Job], processes: int, progress: bool):
     with one_thread_per_child(), _progress_bar(len(jobs), progress) as bar:
         with ProcessPoolExecutor(max_workers=processes, mp_context=mp.get_context("spawn")) as ex:
             futs = [ex.submit(_recording_worker, j) for j in jobs]  # already ordered: largest first
-            for f in as_completed(futs):
-                mask, res, caught = f.result()
-                for category, message in caught:  # shown here, where the caller can see or filter them
-                    warnings.warn(message, category, stacklevel=4)
-                out.append((mask, res))
-                bar.update(1)
+            try:
+                for f in as_completed(futs):
+                    mask, res, caught = f.result()  # a worker's exception (a bug) is raised here
+                    for category, message in caught:  # shown here, where the caller can see or filter them
+                        warnings.warn(message, category, stacklevel=4)
+                    out.append((mask, res))
+                    bar.update(1)
+            except BaseException:
+                for f in futs:  # the topologies not yet started are not designed for nothing
+                    f.cancel()
+                raise
     return out
 
 

@@ -113,13 +113,15 @@ class _Attempt:
         out = self.stage("controller", lambda: controller_key(config, mask, options), self.solve_controller)
         if isinstance(out, DesignFailure):
             return out
-        k = _project_k(config, mk, out[0]["K"])
-        kx, ku, pz = k[:, : config.n_x], k[:, config.n_x :], out[0]["Pz"]
+        ctrl, _ = out
+        k = _project_k(config, mk, ctrl["K"])
+        kx, ku, pz = k[:, : config.n_x], k[:, config.n_x :], ctrl["Pz"]
         out = self.stage("observer", lambda: observer_key(config, mask, options), self.solve_observer)
         if isinstance(out, DesignFailure):
             return out
-        gain_l = np.where(mk["L"], out[0]["L"], 0.0)
-        beta, sigma = float(out[1]["beta"]), float(out[1]["sigma"])
+        obs, obs_meta = out
+        gain_l = np.where(mk["L"], obs["L"], 0.0)
+        beta, sigma = float(obs_meta["beta"]), float(obs_meta["sigma"])
         if sigma < -SIGMA_CLIP_TOL:
             return DesignFailure("observer", CHECK_FAILED, f"σ = {sigma:.3g} < 0 beyond round-off")
         # σ comes back about -1e-10 where E = 0 (one coalition); raising σ only relaxes the LMI
@@ -135,8 +137,9 @@ class _Attempt:
         out = self.stage("analysis", lambda: analysis_key(config, mask, amat, options), solve_analysis)
         if isinstance(out, DesignFailure):
             return out
+        pmat = out[0]["P"]
         structured = options.analysis != "lyapunov"
-        pmat = 0.5 * (out[0]["P"] + out[0]["P"].T)
+        pmat = 0.5 * (pmat + pmat.T)
         if structured:
             pmat = np.where(mk["P"], pmat, 0.0)
         g = TopologyGains(mask, kx, ku, gain_l, pmat, pz, beta, sigma, self.status, {}, 0.0)
