@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import re
 import shlex
 import signal
 import sys
 import threading
 import time
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,17 +14,24 @@ from typing import Any
 
 import yaml
 
-from coalenv.atomic import publish, save_model, save_replay_buffer, write_json, write_text
+from coalenv.atomic import publish, save_model, write_json, write_text
 from coalenv.errors import CheckpointError, ConfigError, MissingExtraError, NoCheckpointError, RunFolderError
 from coalenv.runfolder import claim_folder
 from coalenv.validate import integer, load_yaml, mapping
 
+from .checkpoints import (
+    checkpoint_steps,
+    checkpoints,
+    latest_checkpoint,
+    replay_buffer_path,
+    rollout_checkpoints,
+    save_checkpoint,
+)
 from .common import ALGOS, HYPERPARAMS_DIR, FixedInitialStates, RunConfig, check_name, validation_initial_states
 from .hyperparameters import MAX_ENVS, RESERVED, check_hyperparams  # noqa: F401  (RESERVED re-exported)
 
 #: Training seeds stay below this, so that no training env stream is a test stream.
 MAX_TRAIN_SEED = 2**31 - 1
-CHECKPOINT_PREFIX = "model"
 
 
 def algo_class(algo: str):
@@ -94,57 +99,6 @@ def make_train_env(run: RunConfig, n_envs: int, seed: int):
         venv.seed(seed)
         return VecMonitor(venv)
     return make_vec_env(run.env_id, n_envs=n_envs, seed=seed, env_kwargs=run.env_kwargs())
-
-
-def checkpoints(out: Path) -> list[Path]:
-    """The checkpoints in ``out/checkpoints``, newest (most steps) first."""
-    found = []
-    for p in (Path(out) / "checkpoints").glob(f"{CHECKPOINT_PREFIX}_*_steps.zip"):
-        m = re.fullmatch(rf"{CHECKPOINT_PREFIX}_(\d+)_steps\.zip", p.name)
-        if m:
-            found.append((int(m.group(1)), p))
-    return [p for _, p in sorted(found, reverse=True)]
-
-
-def latest_checkpoint(out: Path) -> Path | None:
-    found = checkpoints(out)
-    return found[0] if found else None
-
-
-def replay_buffer_path(ckpt: Path) -> Path:
-    """The replay buffer saved with ``ckpt`` (Stable-Baselines3's CheckpointCallback name)."""
-    steps = re.search(r"_(\d+)_steps", ckpt.name).group(1)
-    return ckpt.with_name(f"{CHECKPOINT_PREFIX}_replay_buffer_{steps}_steps.pkl")
-
-
-def checkpoint_steps(ckpt: Path) -> int:
-    """``num_timesteps`` stored in a checkpoint; `CheckpointError` naming the file when it cannot be read.
-
-    Read with Stable-Baselines3's own reader of its archives (`load_from_zip_file`).
-    """
-    import pickle
-
-    from stable_baselines3.common.save_util import load_from_zip_file
-
-    try:
-        data, _, _ = load_from_zip_file(ckpt, device="cpu")
-        steps = (data or {})["num_timesteps"]
-    # a damaged archive fails in zip, json or torch code (SB3 turns a bad zip into ValueError)
-    except (OSError, EOFError, KeyError, ValueError, RuntimeError, pickle.UnpicklingError, zlib.error) as exc:
-        raise CheckpointError(f"{ckpt}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
-        raise CheckpointError(f"{ckpt}: num_timesteps: expected an integer >= 0 but found {steps!r}")
-    return steps
-
-
-def save_checkpoint(model: Any, out: Path) -> Path:
-    """``out/checkpoints/model_STEPS_steps.zip``, each file written whole. An off-policy model's
-    replay buffer is written first, so that a checkpoint zip never lacks the buffer saved with it."""
-    path = Path(out) / "checkpoints" / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
-    if getattr(model, "replay_buffer", None) is not None:
-        save_replay_buffer(model, replay_buffer_path(path))
-    save_model(model, path)
-    return path
 
 
 def _check_fresh(out: Path, resume: bool) -> None:
@@ -309,7 +263,7 @@ def _train_held(spec: _RunSpec, resume, progress, eval_freq, checkpoint_freq, ar
     _append_command(out, argv)
     slots = venv.num_envs  # the multi-agent adapter has one slot per car and copy
     eval_cb = _eval_callback(spec.run, out, eval_freq, slots, resume=start is not None)
-    ckpt_cb = _checkpoint_callback(out, checkpoint_freq)
+    ckpt_cb = rollout_checkpoints(out, checkpoint_freq)
     stop = _interrupt_callback()
     callbacks = CallbackList([c for c in (ckpt_cb, eval_cb, stop) if c is not None])
     remaining = max(0, timesteps - done)
@@ -366,34 +320,6 @@ def _train_held(spec: _RunSpec, resume, progress, eval_freq, checkpoint_freq, ar
         print(f"trained {model.num_timesteps} steps for the {timesteps} asked: {algo} trains whole rollouts")
     venv.close()
     return final
-
-
-def _checkpoint_callback(out: Path, every: int):
-    """Checkpoints at rollout starts: the first one at or past each multiple of ``every`` steps.
-
-    There, and only there, a model's ``num_timesteps`` is what its weights were trained on: an
-    on-policy model has just trained on every rollout it collected, and an off-policy one holds
-    every step in its replay buffer (mid-rollout, an on-policy model has collected steps it never
-    trains on, and an off-policy one has counted a step it has not yet stored).
-    """
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class RolloutCheckpoints(BaseCallback):
-        def _next(self) -> int:
-            return (self.model.num_timesteps // every + 1) * every
-
-        def _on_training_start(self) -> None:
-            self.due = self._next()
-
-        def _on_rollout_start(self) -> None:
-            if self.model.num_timesteps >= self.due:
-                save_checkpoint(self.model, out)
-                self.due = self._next()
-
-        def _on_step(self) -> bool:
-            return True
-
-    return RolloutCheckpoints()
 
 
 def _eval_callback(run: RunConfig, out: Path, eval_freq: int, slots: int, resume: bool):
