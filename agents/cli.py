@@ -77,7 +77,10 @@ def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     keep = argparse.SUPPRESS  # not given: train()'s own default
     t.add_argument("--algo", required=True, help=f"one of {', '.join(ALGOS)}")
     t.add_argument(
-        "--env", dest="env_id", help=f"one of {', '.join(ENV_IDS)} (default: the config's env_id, else Platoon-v0)"
+        "--env",
+        dest="env_id",
+        metavar="ENV",
+        help=f"one of {', '.join(ENV_IDS)} (default: the config's env_id, else Platoon-v0)",
     )
     t.add_argument(
         "--config", default=keep, help="run config .yml/.json: {platoon: PlatoonConfig fields, env: EnvOptions fields}"
