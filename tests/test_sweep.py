@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 import os
 import socket
 import subprocess
@@ -79,22 +80,23 @@ def local_ray():
         ({"grid": {"noise": [0.0]}, "search": {"space": {"process_noise": {"choice": [0.1]}}}}, r"sweep either"),
         ({"metric": "cost"}, r"metric: expected one of"),
         (
-            {"search": {"engine": "tunes", "space": {"n_cars": {"randint": [2, 3]}}}},
-            r"search\.engine: expected one of \['random', 'tune'\] but found 'tunes'; did you mean 'tune'\?",
+            {"search": {"engine": "randm", "space": {"n_cars": {"randint": [2, 3]}}}},
+            r"search\.engine: expected one of \['random'\] but found 'randm'; did you mean 'random'\?",
         ),
         (
-            {"search": {"engine": "tune", "space": {"link_cost": {"uniform": [-1.0, 3.0]}}}},
-            r"search\.space\.link_cost\.uniform\.0: link_cost: expected a value >= 0",
+            {"search": {"engine": "tune", "space": {"n_cars": {"randint": [2, 3]}}}},
+            r"search\.engine: expected one of \['random'\] but found 'tune'; sweeps run their trials as Ray tasks",
         ),
         (
+            # a choice that no sample draws is checked too (one sample, seed 0, draws ppo)
             {
-                "search": {"engine": "tune", "space": {"algo": {"choice": ["ppo", "dqn"]}}},
+                "search": {"num_samples": 1, "seed": 0, "space": {"algo": {"choice": ["ppo", "dqn"]}}},
                 "trial": {**TINY_TRIAL, "hyperparams": {"dqn": {"n_step": 8}}},
             },
             r"unknown hyperparameter",
         ),
         (
-            {"search": {"engine": "tune", "space": {"n_cars": {"randint": [2, 3]}}, "sede": 1}},
+            {"search": {"engine": "random", "space": {"n_cars": {"randint": [2, 3]}}, "sede": 1}},
             r"unknown search key 'sede'",
         ),
     ],
@@ -103,7 +105,7 @@ def test_bad_specs_are_errors_before_any_trial(tmp_path, monkeypatch, change, ma
     def no_ray(*a, **k):
         raise AssertionError("Ray was started for an invalid spec")
 
-    monkeypatch.setattr(sw, "ray_session", no_ray)
+    monkeypatch.setattr(sw.engine, "ray_session", no_ray)  # where run_sweep finds it
     s = {**spec(seed=[0, 1]), **change}
     with pytest.raises(ConfigError, match=match):
         sw.run_sweep(s, tmp_path / "out")
@@ -152,6 +154,32 @@ def test_trial_ids_are_deterministic_and_search_samples_are_seeded():
     assert noisy.trials[0].run["env"]["process_noise"] == noisy.trials[0].run["env"]["measurement_noise"] == 0.02
 
 
+def test_the_random_search_draws_what_its_docstring_says():
+    space = {
+        "link_cost": ("loguniform", [0.5, 5.0]),
+        "n_cars": ("randint", [2, 3]),
+        "period_steps": ("choice", [50, 100, 200]),
+        "noise": ("uniform", [0.0, 0.1]),
+    }
+    pts = sw.sample_space(space, 400, 7)
+    assert pts == sw.sample_space(space, 400, 7)
+    # an independent recomputation: the variables in the order of the space, point after point
+    rng = np.random.default_rng([sw.SEARCH_TAG, 7])
+    for p in pts[:20]:
+        c = math.exp(rng.uniform(math.log(0.5), math.log(5.0)))
+        n = int(rng.integers(2, 4))  # low..high inclusive
+        k = [50, 100, 200][int(rng.integers(3))]
+        u = rng.uniform(0.0, 0.1)
+        assert p == {"link_cost": float(f"{c:.6g}"), "n_cars": n, "period_steps": k, "noise": float(f"{u:.6g}")}
+    assert {p["n_cars"] for p in pts} == {2, 3} and all(type(p["n_cars"]) is int for p in pts)
+    assert {p["period_steps"] for p in pts} == {50, 100, 200}
+    costs = np.array([p["link_cost"] for p in pts])
+    assert costs.min() >= 0.5 and costs.max() < 5.0
+    # log-uniform: half of the points below the geometric mean of the bounds, not the arithmetic one
+    assert abs(np.mean(costs < math.sqrt(0.5 * 5.0)) - 0.5) < 0.08
+    assert abs(np.mean([p["noise"] for p in pts]) - 0.05) < 0.01
+
+
 # ------------------------------------------------------------------ a real tiny sweep on 2 workers
 
 
@@ -163,6 +191,8 @@ def test_tiny_sweep_on_two_local_workers(tmp_path, local_ray):
     spans = [(r["timings"][0]["start"], r["timings"][0]["end"], r["pid"]) for r in res.results.values()]
     assert len({p for *_, p in spans}) == 2
     assert any(a[0] < b[1] and b[0] < a[1] for i, a in enumerate(spans) for b in spans[i + 1 :])
+    # each result names the Ray node that ran it: here the one local node
+    assert {r["node"] for r in res.results.values()} == {ray.get_runtime_context().get_node_id()}
     for tid, r in res.results.items():
         folder = out / "trials" / tid
         for name in ("train/model.zip", "train/config.yml", "train/args.yml", "train/command.txt"):
@@ -339,108 +369,3 @@ def test_the_specs_in_the_readme_and_benchmarks_are_valid():
     assert len(readme.trials) == 3 * 3 * 3 * 2 * 2 * 20
     tiny = sw.load_sweep(ROOT / "benchmarks" / "sweeps" / "tiny.yml")
     assert len(tiny.trials) == 8 and tiny.swept == ["algo", "seed", "n_cars"]
-
-
-# ------------------------------------------------------------------ engine: tune
-
-
-def tune_spec(grid, space, num_samples=2, seed=0, trial=None):
-    return {
-        "name": "tt",
-        "trial": dict(trial or TINY_TRIAL),
-        "grid": grid,
-        "search": {"engine": "tune", "num_samples": num_samples, "seed": seed, "space": space},
-    }
-
-
-def test_tune_configs_map_to_the_trials_of_the_random_engine():
-    space = {
-        "link_cost": {"loguniform": [0.5, 5.0]},
-        "period_steps": {"choice": [50, 100]},
-        "n_cars": {"randint": [2, 3]},
-    }
-    rnd = sw.load_sweep({**spec(seed=[0, 1]), "search": {"num_samples": 3, "space": space}})
-    tuned = sw.load_sweep(tune_spec({"seed": [0, 1]}, space))
-    assert tuned.engine == "tune" and tuned.trials == [] and tuned.swept == rnd.swept
-    ps = sw.tune_param_space(tuned)
-    assert ps["seed"] == {"grid_search": [0, 1]}
-    assert ps["n_cars"].lower == 2 and ps["n_cars"].upper == 3 + 1  # inclusive, as in the random engine
-    for t in rnd.trials:
-        # Tune's choice samples an index into the list; its floats are rounded as the random engine's
-        config = {**t.params, "period_steps": [50, 100].index(t.params["period_steps"])}
-        config["link_cost"] = t.params["link_cost"] * (1 + 1e-12)
-        assert sw.tune_trial(tuned, config) == t
-
-
-def test_tune_search_on_two_local_workers(tmp_path, local_ray):
-    out = tmp_path / "sw"
-    s = tune_spec({"seed": [0]}, {"link_cost": {"uniform": [1.0, 3.0]}}, trial={**TINY_TRIAL, "platoon": {"n_cars": 2}})
-    res = sw.run_sweep(s, out)
-    assert not res.failed and len(res.results) == 2 and sorted(res.ran) == sorted(res.results)
-    costs = sorted(r["params"]["link_cost"] for r in res.results.values())
-    assert len(set(costs)) == 2 and all(1.0 <= c < 3.0 for c in costs)
-    on_disk = {}
-    for tid, r in res.results.items():
-        folder = out / "trials" / tid
-        assert (folder / "train/model.zip").exists() and (folder / "commands.txt").exists()
-        on_disk[tid] = json.loads((folder / "result.json").read_text())
-        assert on_disk[tid]["status"] == "finished" and on_disk[tid]["attempts"] == 1
-        assert on_disk[tid]["trial"]["run"]["platoon"]["link_cost"] == r["params"]["link_cost"]
-        doc = json.loads((folder / "evaluate/eval.json").read_text())
-        assert on_disk[tid]["metrics"]["total"] == doc["policies"]["ppo:train"]["total"]["mean"]
-    # the gathered tables are the result files
-    with open(out / "trials.csv") as fh:
-        rows = {r["id"]: r for r in csv.DictReader(fh)}
-    assert sorted(rows) == sorted(on_disk)
-    for tid, row in rows.items():
-        assert float(row["total"]) == on_disk[tid]["metrics"]["total"]
-        assert float(row["link_cost"]) == on_disk[tid]["params"]["link_cost"]
-    with open(out / "results.csv") as fh:
-        groups = {float(r["link_cost"]): float(r["total"]) for r in csv.DictReader(fh)}
-    assert groups == {r["params"]["link_cost"]: r["metrics"]["total"] for r in on_disk.values()}
-    # Tune ran them: its own files are under OUT/tune, with the metrics each trial reported
-    reported = {}
-    for p in (out / "tune").glob("tt-1/*/result.json"):
-        last = json.loads(p.read_text().splitlines()[-1])
-        reported[last["coalenv_id"]] = last["total"]
-    assert reported == {tid: r["metrics"]["total"] for tid, r in on_disk.items()}
-    planned = json.loads((out / "sweep.json").read_text())
-    assert planned["engine"] == "tune" and sorted(t["id"] for t in planned["trials"]) == sorted(on_disk)
-
-
-def test_tune_failed_trial_is_retried_once_then_reported_and_resume_skips_finished(tmp_path, local_ray):
-    marks = tmp_path / "marks"
-    marks.mkdir()
-    out = tmp_path / "sw"
-    s = tune_spec({"seed": [0, 1, 2]}, {"n_cars": {"randint": [2, 3]}}, num_samples=1, seed=5)
-    res = sw.run_sweep(s, out, trial_fn=make_hook(marks, always_fail_seed=1, flaky_seed=2))
-    by_seed = {r["params"]["seed"]: r for r in res.results.values()}
-    assert len(by_seed) == 3 and len({r["params"]["n_cars"] for r in by_seed.values()}) == 1
-    bad, flaky = by_seed[1], by_seed[2]
-    assert by_seed[0]["status"] == "finished" and by_seed[0]["attempts"] == 1
-    assert bad["status"] == "failed" and bad["attempts"] == 2 and bad["error"] == "RuntimeError: boom for seed 1"
-    assert [e["attempt"] for e in bad["errors"]] == [1, 2] and "Traceback" in bad["errors"][1]["traceback"]
-    assert flaky["status"] == "finished" and flaky["attempts"] == 2
-    assert flaky["errors"][0]["error"] == "ValueError: flaky first attempt"
-    assert res.failed == [bad["id"]]
-    assert sorted(calls(marks)) == sorted([by_seed[0]["id"]] + [bad["id"]] * 2 + [flaky["id"]] * 2)
-    assert "boom for seed 1" in (out / "trials" / bad["id"] / "log.txt").read_text()
-    md = (out / "results.md").read_text()
-    n = bad["params"]["n_cars"]
-    assert f"- `{bad['id']}` (failed after 2 attempts): RuntimeError: boom for seed 1" in md
-    assert f"| {n} | 2/3 (1 failed) | {1000 + 10 * n + 1:.1f} ± 1.4 |" in md  # seeds 0 and 2
-    with open(out / "trials.csv") as fh:
-        rows = {r["id"]: r for r in csv.DictReader(fh)}
-    assert rows[bad["id"]]["status"] == "failed" and "boom" in rows[bad["id"]]["error"]
-    with pytest.raises(FileExistsError, match="continue it with --resume"):
-        sw.run_sweep(s, out, trial_fn=make_hook(marks, None, None))
-    # resume: Tune samples the same point; the finished trials return their stored result unrun
-    mtimes = {i: (out / "trials" / i / "result.json").stat().st_mtime_ns for i in (by_seed[0]["id"], flaky["id"])}
-    (marks / "calls.log").unlink()
-    again = sw.run_sweep(s, out, resume=True, trial_fn=make_hook(marks, always_fail_seed=None, flaky_seed=None))
-    assert sorted(again.results) == sorted(res.results) and not again.failed
-    assert again.ran == [bad["id"]] and calls(marks) == [bad["id"]]
-    assert again.results[bad["id"]]["attempts"] == 1
-    for i, m in mtimes.items():
-        assert (out / "trials" / i / "result.json").stat().st_mtime_ns == m
-    assert sorted(p.name for p in (out / "tune").iterdir()) == ["locks", "tt-1", "tt-2"]

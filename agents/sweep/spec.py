@@ -1,0 +1,483 @@
+"""The sweep spec: its validation and its expansion into trials, before any Ray.
+
+A spec (YAML or JSON) names the trial defaults (``trial``), a ``grid`` of values to cross and,
+optionally, a ``search``: ``num_samples`` points of a space, each crossed with the grid. The
+search is a plain seeded random search (`sample_space`): the points are drawn before Ray starts,
+so every trial is known, validated and given its id up front, and a rerun draws the same points.
+`load_sweep` checks every key, value and trial (platoon, env options, hyperparameters) and
+returns the `Sweep`; any error is a `ConfigError` naming the field and the trial.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import itertools
+import json
+import math
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from coalenv.config import PlatoonConfig
+from coalenv.errors import ConfigError
+from coalenv.validate import integer, plain, shown
+
+from ..common import ALGOS, ENV_IDS, MULTI_AGENT_ID, RunConfig
+from ..hyperparameters import MAX_ENVS, check_hyperparams
+
+#: Top-level keys of a spec.
+SPEC_KEYS = ("name", "description", "trial", "grid", "search", "metric", "mode")
+#: Keys of the ``trial`` section (defaults of every trial).
+TRIAL_KEYS = (
+    "algo",
+    "seed",
+    "env_id",
+    "timesteps",
+    "n_envs",
+    "hyperparams",
+    "eval_episodes",
+    "eval_seed",
+    "eval_freq",
+    "checkpoint_freq",
+    "policies",
+    "plots",
+    "platoon",
+    "env",
+)
+#: Variables a grid or a search may sweep, and where each one lands.
+SWEEP_VARS = {
+    "algo": "trial",
+    "seed": "trial",
+    "env_id": "trial",
+    "timesteps": "trial",
+    "n_cars": "platoon",
+    "link_cost": "platoon",
+    "period_steps": "platoon",
+    "kappa_steps": "platoon",
+    "noise": "env",  # process_noise = measurement_noise = noise
+    "process_noise": "env",
+    "measurement_noise": "env",
+}
+SEARCH_KEYS = ("engine", "num_samples", "seed", "space")
+#: How a search draws its points: ``random`` (`sample_space`), the only one; the key is accepted so
+#: that a spec may say so.
+ENGINES = ("random",)
+DISTRIBUTIONS = ("choice", "uniform", "loguniform", "randint")
+#: Metrics a sweep can rank by; ``vs_lmi`` is the relative paired difference against the LMI switcher.
+METRICS = ("total", "vs_lmi", "J_x", "J_e", "comm", "links_mean", "switches")
+MODES = ("min", "max")
+#: Short names of the swept variables in trial ids.
+SHORT = {
+    "seed": "s",
+    "n_cars": "N",
+    "link_cost": "c",
+    "period_steps": "T",
+    "kappa_steps": "kappa",
+    "timesteps": "steps",
+    "process_noise": "pnoise",
+    "measurement_noise": "mnoise",
+}
+#: Tag of the random stream of a search: SeedSequence([SEARCH_TAG, search.seed]).
+SEARCH_TAG = 0x5E_A4C4
+DEFAULT_TRIAL: dict[str, Any] = {
+    "seed": 0,
+    "env_id": "coalenv/Platoon-v0",
+    "n_envs": None,
+    "hyperparams": None,
+    "eval_episodes": 100,
+    "eval_seed": 0,
+    "eval_freq": 20_000,
+    "checkpoint_freq": 20_000,
+    "policies": ["lmi"],
+    "plots": True,
+    "platoon": {},
+    "env": {},
+}
+
+
+# --------------------------------------------------------------------------- the spec
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One train-plus-evaluate run: everything it needs, as plain data (sent to a Ray worker)."""
+
+    id: str
+    params: dict[str, Any]
+    """The swept variables and their values for this trial (seed included)."""
+    algo: str
+    seed: int
+    env_id: str
+    timesteps: int
+    n_envs: int | None
+    hyperparams: dict[str, Any] | None
+    """Overrides of the shipped hyperparameters of ``algo`` (None: the shipped ones)."""
+    eval_episodes: int
+    eval_seed: int
+    eval_freq: int
+    checkpoint_freq: int
+    policies: tuple[str, ...]
+    plots: bool
+    run: dict[str, Any]
+    """`RunConfig.to_dict()` of the trial's platoon and env options."""
+
+    def run_config(self) -> RunConfig:
+        return RunConfig.from_mapping(self.run)
+
+    def definition(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("id")
+        d["policies"] = list(self.policies)
+        return d
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A validated spec: its name, the trials, which variables vary and how to rank them."""
+
+    name: str
+    trials: list[Trial]
+    swept: list[str]
+    """Swept variables (grid first, then the search space), seed included."""
+    sampled: list[str]
+    """The variables drawn by the search (continuous ones are scattered in the plots)."""
+    metric: str = "total"
+    mode: str = "min"
+    spec: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    """Remarks for the user (e.g. duplicate search samples, which are run once)."""
+
+    @property
+    def group_vars(self) -> list[str]:
+        return [v for v in self.swept if v != "seed"]
+
+
+def _where(src: str, *path: object) -> str:
+    return src + ": " + ".".join(str(p) for p in path) if path else src
+
+
+def _check_keys(src: str, where: tuple, data: Any, valid: Iterable[str]) -> dict[str, Any]:
+    valid = list(valid)
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{_where(src, *where)}: expected a mapping but found {data!r}")
+    for key in data:
+        if key not in valid:
+            near = difflib.get_close_matches(str(key), valid, n=1, cutoff=0.5)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            section = f"{'.'.join(map(str, where))} " if where else ""
+            raise ConfigError(f"{src}: unknown {section}key {key!r}{hint} Valid keys are {valid}")
+    return dict(data)
+
+
+def _int(src: str, where: tuple, v: Any, low: int, high: int | None = None) -> int:
+    """An integer (Python, numpy or an integral float) in range, as an ``int``."""
+    try:
+        return integer("", v, low, high)
+    except ConfigError as exc:
+        rng = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise type(exc)(f"{_where(src, *where)}: expected an integer {rng} but found {shown(v)}") from None
+
+
+def read_spec(path: str | Path) -> dict[str, Any]:
+    """The spec file as a mapping (YAML or JSON), with errors that name the file."""
+    from coalenv.config import read_mapping
+
+    return read_mapping(path, "sweep spec")
+
+
+def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> Sweep:
+    """Validate a spec (a mapping or a file) and expand it into trials; raises `ConfigError`."""
+    if not isinstance(spec, Mapping):
+        src = src or str(spec)
+        name_default = Path(spec).stem
+        spec = read_spec(spec)
+    else:
+        src = src or "sweep spec"
+        name_default = "sweep"
+    spec = _check_keys(src, (), plain(spec), SPEC_KEYS)  # numpy values as Python ones
+    name = spec.get("name", name_default)
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name):
+        raise ConfigError(f"{src}: name: expected letters, digits, '.', '_' or '-' but found {name!r}")
+    metric = spec.get("metric", "total")
+    if metric not in METRICS:
+        raise ConfigError(f"{src}: metric: expected one of {list(METRICS)} but found {metric!r}")
+    mode = spec.get("mode", "min")
+    if mode not in MODES:
+        raise ConfigError(f"{src}: mode: expected one of {list(MODES)} but found {mode!r}")
+    base = _check_keys(src, ("trial",), spec.get("trial"), TRIAL_KEYS)
+    base = {**DEFAULT_TRIAL, **base}
+    grid = _check_grid(src, spec.get("grid"))
+    space, samples, notes = _search(src, spec.get("search") if "search" in spec else None, grid)
+    if "noise" in grid or "noise" in space:
+        both = ("process_noise", "measurement_noise")
+        if any(v in grid or v in space or v in (base.get("env") or {}) for v in both):
+            raise ConfigError(
+                f"{src}: 'noise' sets both process_noise and measurement_noise; sweep either 'noise' or those two"
+            )
+    swept = list(grid) + [v for v in space if v not in grid]
+    if "algo" not in grid and "algo" not in space and "algo" not in base:
+        raise ConfigError(f"{src}: no algorithm: set trial.algo or sweep grid.algo (one of {list(ALGOS)})")
+    # the bounds of every distribution must be valid values too, even those no sample hits
+    for var, (dist, args) in space.items():
+        for i, v in enumerate(args if dist == "choice" else args[:2]):
+            _trial_fields(src, ("search", "space", var, dist, i), base, {var: v})
+    combos = [dict(zip(grid, vals)) for vals in itertools.product(*grid.values())] if grid else [{}]
+    trials, seen = [], {}
+    for sample in samples:
+        for combo in combos:
+            params = {**combo, **sample}
+            values = ", ".join(f"{k}={params[k]!r}" for k in swept)
+            t = build_trial(src, (f"{'search' if sample else 'grid'} trial ({values})",), base, params)
+            if t.id in seen:
+                raise ConfigError(f"{src}: two trials have the same parameters {params} (trial {t.id})")
+            seen[t.id] = t
+            trials.append(t)
+    # every (algo, env) pair's hyperparameters, checked once, with each choice of a sampled name
+    # crossed with the grid (a choice that no sample drew is still part of the spec)
+    names = {var: space[var][1] for var in ("algo", "env_id") if var in space}
+    pairs = list(trials)
+    for combo in combos if names else []:
+        for vals in itertools.product(*names.values()):
+            pairs.append(build_trial(src, ("search", "space"), base, {**combo, **dict(zip(names, vals))}))
+    checked = set()
+    for t in pairs:
+        if (t.algo, t.env_id) not in checked:
+            checked.add((t.algo, t.env_id))
+            _check_hyperparams(src, t)
+    return Sweep(name, trials, swept, list(space), metric, mode, dict(spec), notes)
+
+
+def _check_grid(src: str, grid: Any) -> dict[str, list]:
+    grid = _check_keys(src, ("grid",), grid, SWEEP_VARS)
+    for var, values in grid.items():
+        if not isinstance(values, (list, tuple)) or not values:
+            raise ConfigError(f"{_where(src, 'grid', var)}: expected a non-empty list of values but found {values!r}")
+        grid[var] = values = list(values)
+        dup = [v for i, v in enumerate(values) if v in values[:i]]
+        if dup:
+            raise ConfigError(f"{_where(src, 'grid', var)}: value {dup[0]!r} is given twice")
+    return grid
+
+
+def _search(
+    src: str, search: Any, grid: Mapping[str, Any]
+) -> tuple[dict[str, tuple[str, list]], list[dict[str, Any]], list[str]]:
+    """The ``search`` section: its space, its distinct points (``[{}]`` without a search) and notes."""
+    if search is None:
+        return {}, [{}], []
+    search = _check_keys(src, ("search",), search, SEARCH_KEYS)
+    engine = search.get("engine", "random")
+    if engine not in ENGINES:
+        near = difflib.get_close_matches(str(engine), ENGINES, n=1)
+        hint = f"; did you mean {near[0]!r}?" if near else ""
+        if engine == "tune":  # sweeps do not run on Ray Tune: docs/choices.md, section 9
+            hint = "; sweeps run their trials as Ray tasks, with this seeded random search"
+        raise ConfigError(f"{src}: search.engine: expected one of {list(ENGINES)} but found {engine!r}{hint}")
+    space = _check_space(src, search.get("space"), grid)
+    n = _int(src, ("search", "num_samples"), search.get("num_samples", 1), 1, 100_000)
+    seed = _int(src, ("search", "seed"), search.get("seed", 0), 0)
+    drawn = sample_space(space, n, seed)
+    samples = [dict(p) for p in dict.fromkeys(tuple(p.items()) for p in drawn)]
+    notes = []
+    if len(samples) < n:
+        notes.append(f"search: {n} samples gave {len(samples)} distinct points; each is run once")
+    return space, samples, notes
+
+
+def _check_space(src: str, space: Any, grid: Mapping[str, Any]) -> dict[str, tuple[str, list]]:
+    space = _check_keys(src, ("search", "space"), space, SWEEP_VARS)
+    if not space:
+        raise ConfigError(f"{src}: search.space: expected at least one variable to sample")
+    out = {}
+    for var, d in space.items():
+        where = ("search", "space", var)
+        if var in grid:
+            raise ConfigError(f"{_where(src, *where)}: {var!r} is in the grid too; sweep it in one of the two")
+        if var == "seed":
+            raise ConfigError(f"{_where(src, *where)}: seeds are replicates, not a search variable: put them in grid")
+        d = _check_keys(src, where, d, DISTRIBUTIONS)
+        if len(d) != 1:
+            raise ConfigError(f"{_where(src, *where)}: expected one of {list(DISTRIBUTIONS)} but found {sorted(d)}")
+        ((dist, args),) = d.items()
+        where = (*where, dist)
+        if dist == "choice":
+            if not isinstance(args, list) or not args:
+                raise ConfigError(f"{_where(src, *where)}: expected a non-empty list but found {args!r}")
+        else:
+            if not isinstance(args, list) or len(args) != 2:
+                raise ConfigError(f"{_where(src, *where)}: expected [low, high] but found {args!r}")
+            if var in ("algo", "env_id"):
+                raise ConfigError(f"{_where(src, *where)}: {var} is a name; sample it with choice")
+            lo, hi = args
+            if dist == "randint":
+                for i, v in enumerate(args):
+                    _int(src, (*where, i), v, -(2**62))
+                if lo > hi:
+                    raise ConfigError(f"{_where(src, *where)}: expected low <= high but found {args!r}")
+            else:
+                for v in args:
+                    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                        raise ConfigError(f"{_where(src, *where)}: expected finite numbers but found {args!r}")
+                if not lo < hi:
+                    raise ConfigError(f"{_where(src, *where)}: expected low < high but found {args!r}")
+                if dist == "loguniform" and lo <= 0:
+                    raise ConfigError(f"{_where(src, *where)}: expected 0 < low but found {args!r}")
+        out[var] = (dist, list(args))
+    return out
+
+
+def sample_space(space: Mapping[str, tuple[str, list]], n: int, seed: int) -> list[dict[str, Any]]:
+    """The search: ``n`` independent points of ``space``, drawn from ``SeedSequence([SEARCH_TAG, seed])``.
+
+    A plain random search, the same on every call (so a resumed sweep finds the same trials):
+    ``choice`` picks uniformly from its list, ``uniform`` draws from [low, high), ``loguniform``
+    draws its logarithm uniformly from [log low, log high), and ``randint`` picks from
+    low..high inclusive; the variables are drawn in the order of the space, point after point.
+    Floats are rounded to 6 significant digits so that they read back from the result files
+    unchanged.
+    """
+    rng = np.random.default_rng([SEARCH_TAG, int(seed)])
+    points = []
+    for _ in range(n):
+        p: dict[str, Any] = {}
+        for var, (dist, args) in space.items():
+            if dist == "choice":
+                p[var] = args[int(rng.integers(len(args)))]
+            elif dist == "randint":
+                p[var] = int(rng.integers(args[0], args[1], endpoint=True))
+            elif dist == "uniform":
+                p[var] = float(f"{rng.uniform(args[0], args[1]):.6g}")
+            else:
+                p[var] = float(f"{math.exp(rng.uniform(math.log(args[0]), math.log(args[1]))):.6g}")
+        points.append(p)
+    return points
+
+
+def build_trial(src: str, where: tuple, base: Mapping[str, Any], params: Mapping[str, Any]) -> Trial:
+    """The trial of the defaults ``base`` with the swept values ``params``, validated, with its id."""
+    trial = Trial(id="", **_trial_fields(src, where, base, params))
+    return replace(trial, id=trial_id(trial))
+
+
+def _trial_fields(src: str, where: tuple, base: Mapping[str, Any], params: Mapping[str, Any]) -> dict[str, Any]:
+    """Validate the defaults with the swept values; the fields of their `Trial`, its id aside.
+    ``where`` names the trial in errors."""
+    from coalenv.episode import EnvOptions
+
+    from ..train import MAX_TRAIN_SEED
+
+    t = dict(base)
+    platoon = _check_keys(
+        src, ("trial", "platoon"), t.pop("platoon"), [f.name for f in dataclasses.fields(PlatoonConfig)]
+    )
+    env = _check_keys(src, ("trial", "env"), t.pop("env"), [f.name for f in dataclasses.fields(EnvOptions)])
+    for var, v in params.items():
+        dest = SWEEP_VARS[var]
+        if dest == "trial":
+            t[var] = v
+        elif dest == "platoon":
+            platoon[var] = v
+        elif var == "noise":
+            env["process_noise"] = env["measurement_noise"] = v
+        else:
+            env[var] = v
+    here = _where(src, *where) if where else src
+    if t.get("algo") not in ALGOS:
+        near = difflib.get_close_matches(str(t.get("algo")), ALGOS, n=1)
+        hint = f"; did you mean {near[0]!r}?" if near else ""
+        raise ConfigError(f"{here}: algo: expected one of {list(ALGOS)} but found {t.get('algo')!r}{hint}")
+    if t["env_id"] not in ENV_IDS:
+        near = difflib.get_close_matches(str(t["env_id"]), ENV_IDS, n=1)
+        hint = f"; did you mean {near[0]!r}?" if near else ""
+        raise ConfigError(f"{here}: env_id: expected one of {list(ENV_IDS)} but found {t['env_id']!r}{hint}")
+    if t["algo"] == "dqn" and t["env_id"] == MULTI_AGENT_ID:
+        raise ConfigError(f"{here}: algo 'dqn' needs a Discrete action space; the multi-agent env is MultiBinary")
+    if "timesteps" not in t:
+        raise ConfigError(f"{src}: trial.timesteps: required (env steps of training per trial)")
+    t["timesteps"] = _int(here, ("timesteps",), t["timesteps"], 1)
+    t["seed"] = _int(here, ("seed",), t["seed"], 0, MAX_TRAIN_SEED)
+    if t["n_envs"] is not None:
+        t["n_envs"] = _int(here, ("n_envs",), t["n_envs"], 1, MAX_ENVS)
+    # one evaluation episode is allowed: its statistics have no interval (ci95 None)
+    for k in ("eval_episodes", "eval_freq", "checkpoint_freq"):
+        t[k] = _int(here, (k,), t[k], 1)
+    t["eval_seed"] = _int(here, ("eval_seed",), t["eval_seed"], 0)
+    if not isinstance(t["plots"], bool):
+        raise ConfigError(f"{here}: plots: expected true or false but found {t['plots']!r}")
+    policies = _check_policies(here, t["policies"])
+    hp = t["hyperparams"]
+    if hp is not None:
+        hp = _check_keys(src, ("trial", "hyperparams"), hp, ALGOS)
+        for a, v in hp.items():
+            if not isinstance(v, Mapping):
+                raise ConfigError(f"{src}: trial.hyperparams.{a}: expected a mapping of hyperparameters")
+        hp = dict(hp.get(t["algo"]) or {}) or None
+    try:
+        run = RunConfig.from_mapping({"env_id": t["env_id"], "platoon": platoon, "env": env})
+    except ConfigError as exc:
+        raise type(exc)(f"{here}: {exc}") from None
+    checked = ("algo", "seed", "env_id", "timesteps", "n_envs", "eval_episodes", "eval_seed", "eval_freq")
+    fields = {k: t[k] for k in (*checked, "checkpoint_freq", "plots")}  # each one checked above
+    return {**fields, "params": dict(params), "hyperparams": hp, "policies": policies, "run": run.to_dict()}
+
+
+def _check_policies(here: str, policies: Any) -> tuple[str, ...]:
+    from ..evaluate import BUILTIN
+
+    if not isinstance(policies, list) or not all(isinstance(p, str) for p in policies):
+        raise ConfigError(f"{here}: policies: expected a list of policy names but found {policies!r}")
+    for p in policies:
+        if p not in BUILTIN and not re.fullmatch(r"oracle:[1-9]\d*", p):
+            near = difflib.get_close_matches(p, BUILTIN, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise ConfigError(f"{here}: policies: unknown policy {p!r}{hint} Valid: {list(BUILTIN)} or oracle:DEPTH")
+    # the LMI switcher is always scored: it is the reference of the paired difference
+    return ("lmi", *dict.fromkeys(p for p in policies if p != "lmi"))
+
+
+def _check_hyperparams(src: str, t: Trial) -> None:
+    """The trial's hyperparameters (the shipped ones updated by ``trial.hyperparams``), as `coalenv train`
+    will check them, before Ray starts."""
+    from ..train import load_hyperparams
+
+    hp = load_hyperparams(t.algo, t.env_id, n_envs=t.n_envs)
+    if t.hyperparams:
+        check_hyperparams(
+            t.algo,
+            {**hp, **t.hyperparams},
+            f"{src}: trial.hyperparams.{t.algo}",
+            n_envs=t.n_envs,
+            multi_agent=t.env_id == MULTI_AGENT_ID,
+        )
+
+
+def format_value(v: Any) -> str:
+    """A swept value as trial ids, tables and plots show it (floats in ``%g``)."""
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def trial_id(t: Trial) -> str:
+    """``ALGO-s0-N3-c2.4-...-HASH``: the swept values, readable, and a hash of the whole definition."""
+    text = json.dumps(t.definition(), sort_keys=True, separators=(",", ":"))
+    digest = hashlib.sha256(text.encode()).hexdigest()[:10]
+    parts = [t.algo]
+    for var, v in t.params.items():
+        if var == "algo":
+            continue
+        if var == "env_id":
+            parts.append(str(v).split("/")[-1])
+        else:
+            parts.append(f"{SHORT.get(var, var)}{format_value(v)}")
+    name = "-".join(parts)
+    name = re.sub(r"[^A-Za-z0-9._-]+", "_", name)[:100]
+    return f"{name}-{digest}"
