@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -40,15 +39,28 @@ from coalenv.errors import ConfigError, DesignError
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "RAYON_NUM_THREADS")
 
 
-def _design_in_subprocess(n: int, processes: int, cache_dir: Path) -> dict[str, Any]:
-    """A fresh design of the N-car chain in a new process; the table is saved to the bench cache."""
-    env = {**os.environ, **dict.fromkeys(THREAD_VARS, "1"), "COALENV_CACHE_DIR": str(cache_dir)}
-    cmd = [sys.executable, "-m", "agents.bench", "--_design", str(n), "--processes", str(processes)]
-    root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root, check=False)
-    if proc.returncode != 0:
-        raise DesignError(f"bench: the design of N={n} failed:\n{proc.stderr[-2000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+def _design_in_fresh_process(n: int, processes: int) -> dict[str, Any]:
+    """A fresh design of the N-car chain in a new interpreter; the table is saved to the bench cache.
+
+    The process is started by multiprocessing's spawn, so it imports this module the way this
+    process does (same import path, same working directory) and inherits the environment that
+    `run_bench` set: one thread per library and ``COALENV_CACHE_DIR``.
+    """
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    receive, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_design_child, args=(n, processes, send), name=f"bench-design-N{n}")
+    child.start()
+    send.close()  # the child holds the only writing end: EOF if it dies without a word
+    try:
+        kind, payload = receive.recv()
+    except EOFError:
+        kind, payload = "error", "the process died without a result"
+    child.join()
+    if kind != "ok":
+        raise DesignError(f"bench: the design of N={n} failed (exit code {child.exitcode}):\n{payload[-2000:]}")
+    return payload
 
 
 def _peak_rss_mb() -> float:
@@ -64,7 +76,20 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def _design_child(n: int, processes: int) -> None:
+def _design_child(n: int, processes: int, send) -> None:
+    """In the fresh process: design, save, and send ``("ok", measurements)`` or ``("error", traceback)``."""
+    try:
+        send.send(("ok", _design_measured(n, processes)))
+    except BaseException:
+        import traceback
+
+        send.send(("error", traceback.format_exc()))
+        raise
+    finally:
+        send.close()
+
+
+def _design_measured(n: int, processes: int) -> dict[str, Any]:
     import resource
 
     from coalenv import DesignOptions, PlatoonConfig
@@ -90,7 +115,7 @@ def _design_child(n: int, processes: int) -> None:
         "worker_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
         "processes": processes,
     }
-    print(json.dumps(out))
+    return out
 
 
 def _table(n: int, processes: int):
@@ -242,7 +267,7 @@ def run_bench(
         if n in design_sizes:
             if progress:
                 print(f"N={n}: designing {1 << (n - 1)} topologies from scratch ...", flush=True)
-            row["design"] = _design_in_subprocess(n, processes, cache_dir)
+            row["design"] = _design_in_fresh_process(n, processes)
         if n in synthetic_sizes:
             if progress:
                 print(f"N={n}: decisions on synthetic certificates ...", flush=True)
@@ -394,14 +419,3 @@ def rewrite(out: Path) -> None:
     result = json.loads((out / "scaling.json").read_text())
     write_text(out / "scaling.md", scaling_markdown(result))
     plot_scaling(result, out / "scaling.png")
-
-
-def main_child(argv: list[str]) -> int:
-    n = int(argv[argv.index("--_design") + 1])
-    processes = int(argv[argv.index("--processes") + 1]) if "--processes" in argv else 2
-    _design_child(n, processes)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main_child(sys.argv[1:]))

@@ -56,3 +56,24 @@ def test_evaluate_names_the_worst_case(tmp_path):
     )  # auto is the box at N = 4
     with pytest.raises(ValueError, match="lmi:ellipsoid"):
         evaluate(["lmi:sphere"], RunConfig(), episodes=1)
+
+
+def test_the_fresh_design_process_works_in_the_callers_folder(tmp_path, monkeypatch):
+    """The design of a design size runs in a new interpreter that shares this process' working
+    directory and import path: a relative --cache-dir is the same folder for both."""
+    from pathlib import Path
+
+    from agents.bench import run_bench
+    from coalenv import DesignOptions, PlatoonConfig
+    from coalenv.gains import cache_path
+
+    repo = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(tmp_path)
+    res = run_bench(
+        [2], [2], Path("res"), processes=1, repeats=1, ppo_steps=0, env_steps=10, cache_dir=Path("c"), progress=False
+    )
+    assert res["rows"][0]["design"]["certified"] == 2
+    # the child saved its table under ./c of this folder (where the other columns then read it)
+    saved = cache_path(PlatoonConfig(n_cars=2), DesignOptions(processes=1))
+    assert saved.is_file() and tmp_path / "c" in saved.resolve().parents
+    assert not (repo / "c").exists()
