@@ -1,4 +1,4 @@
-"""8 tiny sweep trials on 1 and on 2 local Ray workers, side by side in one run (issue 6).
+"""8 tiny sweep trials on 1 and on 2 local Ray workers, side by side in one run.
 
 Usage: python benchmarks/sweep_speed.py [--repeats 3] [--timesteps 24576]
 

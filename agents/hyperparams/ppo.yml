@@ -1,5 +1,5 @@
 # PPO hyperparameters, keyed by env id (as rl-baselines3-zoo). Large batches were measured
-# at 3-3.6x the defaults' training rate on 2 cores (issue 4).
+# at 3-3.6x the defaults' training rate on 2 cores.
 coalenv/Platoon-v0:
   n_envs: 8
   policy: MlpPolicy
