@@ -93,24 +93,12 @@ def main() -> int:
     import torch
 
     from agents.sweep import load_sweep
+    from benchmarks.sweep_speed import tiny_spec
     from coalenv import PlatoonConfig
     from coalenv.config import DesignOptions
     from coalenv.gains import design_gains
 
-    spec = {
-        "name": "engines",
-        "trial": {
-            "algo": "ppo",
-            "timesteps": args.timesteps,
-            "n_envs": 2,
-            "hyperparams": {"ppo": {"n_steps": 128, "batch_size": 128, "n_epochs": 4}},
-            "eval_episodes": 10,
-            "policies": ["lmi"],
-            "plots": False,
-            "env": {"horizon_s": 10.0},
-        },
-        "grid": {"seed": [0, 1, 2, 3], "n_cars": [2, 4]},
-    }
+    spec = tiny_spec(args.timesteps, episodes=10)
     real = load_sweep(spec).trials
     trivial = load_sweep({**spec, "grid": {"seed": list(range(args.trivial))}}).trials
     for n in (2, 4):

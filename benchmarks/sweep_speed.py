@@ -49,7 +49,8 @@ def busy_seconds() -> float:
     return (sum(f[:8]) - idle) / os.sysconf("SC_CLK_TCK")
 
 
-def tiny_spec(timesteps: int) -> dict:
+def tiny_spec(timesteps: int, episodes: int = 20) -> dict:
+    """8 tiny PPO trials: seeds 0-3 x N = 2, 4, ``timesteps`` steps, ``episodes`` held-out episodes."""
     return {
         "name": "speed",
         "trial": {
@@ -57,7 +58,7 @@ def tiny_spec(timesteps: int) -> dict:
             "timesteps": timesteps,
             "n_envs": 2,
             "hyperparams": {"ppo": {"n_steps": 128, "batch_size": 128, "n_epochs": 4}},
-            "eval_episodes": 20,
+            "eval_episodes": episodes,
             "policies": ["lmi"],
             "plots": False,
             "env": {"horizon_s": 10.0},

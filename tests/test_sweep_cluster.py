@@ -23,17 +23,8 @@ from ray.cluster_utils import Cluster  # noqa: E402
 
 from agents import sweep as sw  # noqa: E402
 
-#: A trial of a few seconds: 256 PPO steps, 2 held-out episodes of 5 s, the paper's platoon.
-TINY_TRIAL = {
-    "algo": "ppo",
-    "timesteps": 256,
-    "n_envs": 2,
-    "hyperparams": {"ppo": {"n_steps": 64, "batch_size": 64, "n_epochs": 1}},
-    "eval_episodes": 2,
-    "policies": ["lmi"],
-    "plots": False,
-    "env": {"horizon_s": 5.0},
-}
+ROOT = Path(__file__).resolve().parents[1]
+
 #: The head notices a dead node within about 1.5 s (Ray's default is about 15 s).
 FAST_HEALTH_CHECKS = {
     "health_check_period_ms": 500,
@@ -43,7 +34,10 @@ FAST_HEALTH_CHECKS = {
 
 
 def spec(seeds):
-    return {"name": "cl", "trial": dict(TINY_TRIAL), "grid": {"seed": list(seeds)}}
+    """The shipped tiny sweep, made tinier: PPO for 256 steps (one rollout), 2 held-out episodes."""
+    s = sw.read_spec(ROOT / "benchmarks" / "sweeps" / "tiny.yml")
+    s["trial"].update(algo="ppo", timesteps=256, eval_episodes=2, policies=["lmi"])
+    return {**s, "name": "cl", "grid": {"seed": list(seeds)}}
 
 
 @pytest.fixture(scope="module")
