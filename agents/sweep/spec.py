@@ -215,7 +215,7 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
     base = _check_keys(src, ("trial",), spec.get("trial"), TRIAL_KEYS)
     base = {**DEFAULT_TRIAL, **base}
     grid = _check_grid(src, spec.get("grid"))
-    space, samples, notes = _search(src, spec.get("search") if "search" in spec else None, grid)
+    space, samples, notes = _search(src, spec, grid)
     if "noise" in grid or "noise" in space:
         both = ("process_noise", "measurement_noise")
         if any(v in grid or v in space or v in (base.get("env") or {}) for v in both):
@@ -268,12 +268,12 @@ def _check_grid(src: str, grid: Any) -> dict[str, list]:
 
 
 def _search(
-    src: str, search: Any, grid: Mapping[str, Any]
+    src: str, spec: Mapping[str, Any], grid: Mapping[str, Any]
 ) -> tuple[dict[str, tuple[str, list]], list[dict[str, Any]], list[str]]:
-    """The ``search`` section: its space, its distinct points (``[{}]`` without a search) and notes."""
-    if search is None:
+    """The spec's ``search``: its space, its distinct points (``[{}]`` without a search) and notes."""
+    if "search" not in spec:
         return {}, [{}], []
-    search = _check_keys(src, ("search",), search, SEARCH_KEYS)
+    search = _check_keys(src, ("search",), spec["search"], SEARCH_KEYS)
     engine = search.get("engine", "random")
     if engine not in ENGINES:
         near = difflib.get_close_matches(str(engine), ENGINES, n=1)
