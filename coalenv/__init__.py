@@ -50,6 +50,10 @@ def _register() -> None:
     except ImportError:  # pragma: no cover - pettingzoo is a core dependency
         pass
 
+    from .scenarios import register as register_scenarios
+
+    register_scenarios()
+
 
 _register()
 

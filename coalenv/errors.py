@@ -32,6 +32,10 @@ class ConfigTypeError(ConfigError, TypeError):
     """A configuration value of the wrong type (a bool where a number is expected, ...)."""
 
 
+class UnknownScenarioError(ConfigError):
+    """A scenario name that `coalenv.scenarios` does not know (the message lists the valid ones)."""
+
+
 class DesignError(CoalenvError, RuntimeError):
     """The design cannot produce a usable table (e.g. Assumption 1 fails)."""
 
@@ -76,5 +80,6 @@ __all__ = [
     "RunFolderError",
     "SweepError",
     "UnknownKeyError",
+    "UnknownScenarioError",
     "VerificationError",
 ]

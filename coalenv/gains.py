@@ -1,12 +1,14 @@
 """`GainTable`: the certified gains of every topology, saved, cached and shipped.
 
-``design_gains(config)`` returns the table for ``config``: the table shipped
-inside the package when ``config`` is the paper's setup, else a cached
-design, else a fresh design (which is then cached).  Every table carries a
-fingerprint of the config fields and design options that shape it, and a
-sha256 checksum of its arrays and metadata; loading checks both and
-re-verifies every topology in numpy.  A cached table that fails any of it
-is rebuilt with a `coalenv.errors.CacheWarning`.
+``design_gains(config)`` returns the table for ``config``: a table shipped
+inside the package (``coalenv/data``: the paper's and the named scenarios'
+of `coalenv.scenarios`) when one was made for ``config``'s design fields,
+else a cached design, else a fresh design (which is then cached).  Every
+table carries a fingerprint of the config fields and design options that
+shape it, and a sha256 checksum of its arrays and metadata; loading checks
+both and re-verifies every topology in numpy (a shipped table, verified when
+it was written and by the tests, is checked by its checksum only).  A cached
+table that fails any of it is rebuilt with a `coalenv.errors.CacheWarning`.
 
 The fingerprint covers the design only, so one table serves configs that
 differ in ``link_cost``, ``kappa_steps`` or ``period_steps``; an env given a
@@ -37,7 +39,9 @@ from .stagecache import checksum, write_npz
 from .topology import n_links_on, n_topologies, paper_name
 
 FORMAT_VERSION = 1
-SHIPPED_PATH = Path(__file__).with_name("data") / "paper_gains.npz"
+DATA_DIR = Path(__file__).with_name("data")
+"""Where the shipped tables live: every ``*.npz`` in it is one (``benchmarks/scenario_tables.py`` writes them)."""
+SHIPPED_PATH = DATA_DIR / "paper_gains.npz"
 _ARRAYS = ("Kx", "Ku", "L", "P", "Pz")
 
 
@@ -120,14 +124,28 @@ class GainTable:
         return dataclasses.replace(self, config=config, gains=dict(self.gains), dropped=dict(self.dropped))
 
     # ------------------------------------------------------------------ I/O
-    def save(self, path: str | Path) -> Path:
+    def save(self, path: str | Path, *, compress: bool = False, stacked: bool = False) -> Path:
+        """Write the table to ``path`` (an ``.npz``).
+
+        ``compress=True`` deflates it; ``stacked=True`` stores each gain as one
+        array over all topologies (``all_Kx[i]`` is topology ``masks[i]``) instead
+        of five arrays per topology, which loads 256 topologies in milliseconds
+        (numpy parses every array's header). The shipped scenario tables are
+        both (``benchmarks/scenario_tables.py``); `load` reads either layout.
+        """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         arrays: dict[str, np.ndarray] = {}
         meta_top = {}
-        for mask, g in self.gains.items():
+        if stacked:
+            masks = sorted(self.gains)
+            arrays["masks"] = np.array(masks, dtype=np.int64)
             for name in _ARRAYS:
-                arrays[f"t{mask}_{name}"] = getattr(g, name)
+                arrays[f"all_{name}"] = np.stack([getattr(self.gains[m], name) for m in masks])
+        for mask, g in self.gains.items():
+            if not stacked:
+                for name in _ARRAYS:
+                    arrays[f"t{mask}_{name}"] = getattr(g, name)
             meta_top[str(mask)] = {
                 "beta": g.beta,
                 "sigma": g.sigma,
@@ -148,7 +166,7 @@ class GainTable:
         meta = json.loads(json.dumps(meta))
         meta["checksum"] = checksum(arrays, meta)
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-        write_npz(path, arrays)
+        write_npz(path, arrays, compress=compress)
         return path
 
     @classmethod
@@ -188,13 +206,17 @@ class GainTable:
             file_opt = DesignOptions.from_dict(meta["options"])
             gains = {}
             n_top = 1 << file_cfg.n_links
+            row = {int(m): i for i, m in enumerate(arrays["masks"])} if "masks" in arrays else None
             for key, tm in meta["topologies"].items():
                 mask = int(key)
                 if not 0 <= mask < n_top:
                     raise GainTableError(f"{path}: topology {mask} is outside [0, {n_top})")
                 if not isinstance(tm, dict):
                     raise GainTableError(f"{path}: topology {mask}: expected a mapping but found {tm!r}")
-                arr = {n: np.array(arrays[f"t{mask}_{n}"], dtype=float) for n in _ARRAYS}
+                if row is None:
+                    arr = {n: np.array(arrays[f"t{mask}_{n}"], dtype=float) for n in _ARRAYS}
+                else:  # the stacked layout (see save)
+                    arr = {n: np.array(arrays[f"all_{n}"][row[mask]], dtype=float) for n in _ARRAYS}
                 gains[mask] = TopologyGains(
                     mask=mask,
                     beta=float(tm["beta"]),
@@ -343,6 +365,59 @@ def check_table_matches(table: GainTable, config: PlatoonConfig, what: str = "ga
     raise GainTableError(f"{what}: made for another config: {diff}; {hint}")
 
 
+# ----------------------------------------------------------------- shipped
+_SHIPPED_INDEX: dict[tuple, dict[str, Path]] = {}
+
+
+def shipped_tables() -> dict[str, Path]:
+    """Fingerprint -> file of every table shipped in `DATA_DIR`, read from each file's metadata.
+
+    A shipped file whose metadata cannot be read is a broken install: a
+    `GainTableError` names it. Memoized on the files' names, sizes and times.
+    """
+    files = sorted(DATA_DIR.glob("*.npz"))
+    key = tuple((f.name, *_stat(f)) for f in files)
+    if key not in _SHIPPED_INDEX:
+        index: dict[str, Path] = {}
+        for f in files:
+            try:
+                with np.load(f, allow_pickle=False) as z:
+                    index[json.loads(bytes(z["meta"]).decode())["fingerprint"]] = f
+            except Exception as exc:
+                raise GainTableError(
+                    f"{f}: unreadable shipped gain table ({type(exc).__name__}); reinstall coalenv"
+                ) from None
+        _SHIPPED_INDEX.clear()
+        _SHIPPED_INDEX[key] = index
+    return dict(_SHIPPED_INDEX[key])
+
+
+def _stat(f: Path) -> tuple[int, int]:
+    st = f.stat()
+    return st.st_size, st.st_mtime_ns
+
+
+def shipped_path(config: PlatoonConfig, options: DesignOptions | None = None) -> Path | None:
+    """The shipped file that holds the table of ``config`` (and ``options``), or None.
+
+    Only the design fields count (the fingerprint), so a config that differs
+    from a shipped one in ``link_cost``, ``kappa_steps`` or ``period_steps``
+    is served that file.
+    """
+    return shipped_tables().get(fingerprint(config, options or DesignOptions()))
+
+
+def load_shipped(path: str | Path, config: PlatoonConfig, options: DesignOptions | None = None) -> GainTable:
+    """A shipped table for ``config``: its checksum is required and checked, its gains are not re-verified.
+
+    Every shipped table was verified in numpy when it was written and is
+    verified again by the test suite; the sha256 checksum then proves the
+    bytes are those, so loading one costs no solver run and no
+    verification (docs/choices.md, "Named scenarios").
+    """
+    return GainTable.load(path, config, options, verify=False, require_checksum=True)
+
+
 # ------------------------------------------------------------------- cache
 def cache_dir() -> Path:
     """``$COALENV_CACHE_DIR``, else ``$XDG_CACHE_HOME/coalenv``, else ``~/.cache/coalenv``."""
@@ -393,17 +468,11 @@ def design_gains(
     """The certified gain table of ``config``: shipped, cached or freshly designed."""
     config = config or PlatoonConfig.paper()
     options = options or DesignOptions()
-    fp = fingerprint(config, options)
-    if SHIPPED_PATH.exists():
-        try:
-            with np.load(SHIPPED_PATH, allow_pickle=False) as z:
-                shipped_fp = json.loads(bytes(z["meta"]).decode())["fingerprint"]
-        except Exception:  # a broken shipped file is reported by load() below
-            shipped_fp = fp
-        if shipped_fp == fp:
-            table = GainTable.load(SHIPPED_PATH, config, options)
-            table.source = "shipped"
-            return table
+    shipped = shipped_path(config, options)
+    if shipped is not None:
+        table = load_shipped(shipped, config, options)
+        table.source = "shipped"
+        return table
     if cache:
         path = cache_path(config, options)
         if path.exists():
@@ -444,5 +513,8 @@ __all__ = [
     "config_differences",
     "design_gains",
     "design_table",
+    "load_shipped",
+    "shipped_path",
+    "shipped_tables",
     "stage_cache_dir",
 ]

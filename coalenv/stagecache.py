@@ -64,12 +64,13 @@ def checksum(arrays: Mapping[str, np.ndarray], meta: Mapping[str, object]) -> st
     return h.hexdigest()
 
 
-def write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    """``np.savez`` to a temporary name in the same folder, then renamed onto ``path``."""
+def write_npz(path: Path, arrays: Mapping[str, np.ndarray], *, compress: bool = False) -> None:
+    """``np.savez`` (``np.savez_compressed`` with ``compress``) to a temporary name in the same folder,
+    then renamed onto ``path``."""
     tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
     try:
         with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+            (np.savez_compressed if compress else np.savez)(fh, **arrays)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
