@@ -124,14 +124,15 @@ class GainTable:
         return dataclasses.replace(self, config=config, gains=dict(self.gains), dropped=dict(self.dropped))
 
     # ------------------------------------------------------------------ I/O
-    def save(self, path: str | Path, *, compress: bool = False, stacked: bool = False) -> Path:
+    def save(self, path: str | Path, *, stacked: bool = False) -> Path:
         """Write the table to ``path`` (an ``.npz``).
 
-        ``compress=True`` deflates it; ``stacked=True`` stores each gain as one
-        array over all topologies (``all_Kx[i]`` is topology ``masks[i]``) instead
-        of five arrays per topology, which loads 256 topologies in milliseconds
-        (numpy parses every array's header). The shipped scenario tables are
-        both (``benchmarks/scenario_tables.py``); `load` reads either layout.
+        ``stacked=True`` stores each gain once for all topologies, without its
+        exact zeros (`pack_stack`), instead of five arrays per topology: 256
+        topologies of N = 8 then take 3.9 MB instead of 10 MB, in 18 arrays
+        instead of 1281 (numpy parses a header per array). The shipped scenario
+        tables are stacked (``benchmarks/scenario_tables.py``); `load` reads
+        either layout.
         """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -140,8 +141,10 @@ class GainTable:
         if stacked:
             masks = sorted(self.gains)
             arrays["masks"] = np.array(masks, dtype=np.int64)
+            # the fingerprint on its own, so that `shipped_tables` need not parse the whole metadata
+            arrays["fingerprint"] = np.frombuffer(self.fingerprint.encode(), dtype=np.uint8)
             for name in _ARRAYS:
-                arrays[f"all_{name}"] = np.stack([getattr(self.gains[m], name) for m in masks])
+                arrays.update(pack_stack(f"all_{name}", np.stack([getattr(self.gains[m], name) for m in masks])))
         for mask, g in self.gains.items():
             if not stacked:
                 for name in _ARRAYS:
@@ -166,7 +169,7 @@ class GainTable:
         meta = json.loads(json.dumps(meta))
         meta["checksum"] = checksum(arrays, meta)
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-        write_npz(path, arrays, compress=compress)
+        write_npz(path, arrays)
         return path
 
     @classmethod
@@ -196,7 +199,7 @@ class GainTable:
                     raise GainTableError(
                         f"{path}: expected format version {FORMAT_VERSION} but found {meta.get('format_version')}"
                     )
-                arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
+                arrays = {k: z[k] for k in z.files if k != "meta"}  # each read is a fresh array: no copy
             if "checksum" in meta:
                 if meta["checksum"] != checksum(arrays, meta):
                     raise GainTableError(f"{path}: fails its checksum (the file was changed after it was written)")
@@ -206,7 +209,10 @@ class GainTable:
             file_opt = DesignOptions.from_dict(meta["options"])
             gains = {}
             n_top = 1 << file_cfg.n_links
-            row = {int(m): i for i, m in enumerate(arrays["masks"])} if "masks" in arrays else None
+            row = stacks = None
+            if "masks" in arrays:  # the stacked layout (see save)
+                row = {int(m): i for i, m in enumerate(arrays["masks"])}
+                stacks = {n: unpack_stack(f"all_{n}", arrays) for n in _ARRAYS}
             for key, tm in meta["topologies"].items():
                 mask = int(key)
                 if not 0 <= mask < n_top:
@@ -215,8 +221,8 @@ class GainTable:
                     raise GainTableError(f"{path}: topology {mask}: expected a mapping but found {tm!r}")
                 if row is None:
                     arr = {n: np.array(arrays[f"t{mask}_{n}"], dtype=float) for n in _ARRAYS}
-                else:  # the stacked layout (see save)
-                    arr = {n: np.array(arrays[f"all_{n}"][row[mask]], dtype=float) for n in _ARRAYS}
+                else:  # views into one array per gain
+                    arr = {n: stacks[n][row[mask]] for n in _ARRAYS}
                 gains[mask] = TopologyGains(
                     mask=mask,
                     beta=float(tm["beta"]),
@@ -238,7 +244,10 @@ class GainTable:
                 why = "not a numpy .npz archive"
             raise GainTableError(f"{path}: corrupt or truncated gain table ({type(exc).__name__}: {why})") from None
         table = cls(file_cfg, file_opt, dict(sorted(gains.items())), dropped, meta.get("design_time", 0.0), str(path))
-        if meta.get("fingerprint") != table.fingerprint:
+        stored = [meta.get("fingerprint")]
+        if "fingerprint" in arrays:
+            stored.append(bytes(arrays["fingerprint"]).decode(errors="replace"))
+        if any(fp != table.fingerprint for fp in stored):
             raise GainTableError(f"{path}: stored fingerprint does not match its own contents")
         if config is not None:
             opts = options if options is not None else file_opt
@@ -299,6 +308,27 @@ class GainTable:
             "=M: shares the design of mask M (same coalitions)"
         )
         return "\n".join(lines)
+
+
+def pack_stack(name: str, stack: np.ndarray) -> dict[str, np.ndarray]:
+    """``stack`` as three arrays: ``<name>_shape``, ``<name>_nonzero`` (its nonzero pattern, bit-packed)
+    and ``<name>_values`` (its nonzero entries in C order); `unpack_stack` inverts it."""
+    nonzero = stack != 0
+    return {
+        f"{name}_shape": np.array(stack.shape, dtype=np.int64),
+        f"{name}_nonzero": np.packbits(nonzero, axis=None),
+        f"{name}_values": np.ascontiguousarray(stack[nonzero], dtype=float),
+    }
+
+
+def unpack_stack(name: str, arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """The float array that `pack_stack` stored under ``name`` (a `ValueError` if the parts disagree)."""
+    shape = tuple(int(v) for v in arrays[f"{name}_shape"])
+    size = int(np.prod(shape))
+    nonzero = np.unpackbits(arrays[f"{name}_nonzero"], count=size).view(bool).reshape(shape)
+    out = np.zeros(shape)
+    out[nonzero] = arrays[f"{name}_values"]  # a ValueError unless there is one value per nonzero entry
+    return out
 
 
 def _source_tag(g: TopologyGains) -> str:
@@ -370,7 +400,8 @@ _SHIPPED_INDEX: dict[tuple, dict[str, Path]] = {}
 
 
 def shipped_tables() -> dict[str, Path]:
-    """Fingerprint -> file of every table shipped in `DATA_DIR`, read from each file's metadata.
+    """Fingerprint -> file of every table shipped in `DATA_DIR` (read from each file: its
+    ``fingerprint`` member, or its metadata where it has none).
 
     A shipped file whose metadata cannot be read is a broken install: a
     `GainTableError` names it. Memoized on the files' names, sizes and times.
@@ -382,7 +413,11 @@ def shipped_tables() -> dict[str, Path]:
         for f in files:
             try:
                 with np.load(f, allow_pickle=False) as z:
-                    index[json.loads(bytes(z["meta"]).decode())["fingerprint"]] = f
+                    if "fingerprint" in z.files:  # a stacked file (see GainTable.save)
+                        fp = bytes(z["fingerprint"]).decode()
+                    else:
+                        fp = json.loads(bytes(z["meta"]).decode())["fingerprint"]
+                index[fp] = f
             except Exception as exc:
                 raise GainTableError(
                     f"{f}: unreadable shipped gain table ({type(exc).__name__}); reinstall coalenv"

@@ -44,7 +44,8 @@ class Scenario:
     """One named task: a platoon (`PlatoonConfig`) and the env options it runs under.
 
     ``env_options`` holds only the options that differ from `coalenv.env.EnvOptions`'s
-    defaults (read-only); ``options`` is the full `EnvOptions`.
+    defaults (read-only); ``options`` is the full `EnvOptions`, validated when it is read
+    (the shipped scenarios' are checked by the tests).
     """
 
     name: str
@@ -98,62 +99,62 @@ class Scenario:
         return dataclasses.replace(self, **changes)
 
 
-def _long_link_config() -> PlatoonConfig:
-    return PlatoonConfig(n_cars=8, links=chain_links(8) + ((1, 8),))
-
-
 _PAPER = PlatoonConfig.paper()
 
-#: Every scenario, by name (see docs/choices.md, "Named scenarios", for the values).
-SCENARIOS: dict[str, Scenario] = {
-    s.name: s
-    for s in (
-        Scenario("paper", "Paper", "The paper's platoon: N = 4, chain links, no disturbance, reliable links."),
-        Scenario(
-            "noisy",
-            "Noisy",
-            "The paper's platoon with Gaussian process (0.02) and measurement (0.05) noise every plant step.",
-            env_options={"process_noise": 0.02, "measurement_noise": 0.05},
-        ),
-        Scenario(
-            "brake",
-            "Brake",
-            "The leader brakes at 3 m/s² for 2 s from t = 2 s, then recovers as hard for 2 s.",
-            env_options={"leader": "brake", "leader_amplitude": 3.0},
-        ),
-        Scenario(
-            "lossy",
-            "Lossy",
-            "Every requested link fails independently with probability 0.2 in each period.",
-            env_options={"link_loss": 0.2},
-        ),
-        Scenario(
-            "bursty",
-            "Bursty",
-            "Links fail in Gilbert–Elliott bursts: loss rate 0.2, mean outage 4 periods.",
-            env_options={"link_loss": 0.2, "link_burst": 4.0},
-        ),
-        Scenario(
-            "hetero",
-            "Hetero",
-            "Cars and trucks: engine time constants τ = 0.1, 0.5, 0.1, 0.5 s along the chain.",
-            config=PlatoonConfig(tau=(0.1, 0.5, 0.1, 0.5)),
-        ),
-        Scenario("chain6", "Chain6", "Six cars on the chain graph (5 links, 32 topologies).", PlatoonConfig(n_cars=6)),
-        Scenario(
-            "longlink8",
-            "LongLink8",
-            "Eight cars: the chain plus one long-range link {1, 8} that closes a ring (8 links, 256 topologies).",
-            _long_link_config(),
-        ),
-        Scenario(
-            "costly",
-            "CostlyComm",
-            "The paper's platoon with communication 5 times as expensive (c = 12 per link per step).",
-            _PAPER.replace(link_cost=5 * _PAPER.link_cost),
-        ),
-    )
-}
+#: Every scenario, by name, read-only (see docs/choices.md, "Named scenarios", for the values).
+SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
+    {
+        s.name: s
+        for s in (
+            Scenario("paper", "Paper", "The paper's platoon: N = 4, chain links, no disturbance, reliable links."),
+            Scenario(
+                "noisy",
+                "Noisy",
+                "The paper's platoon with Gaussian process (0.02) and measurement (0.05) noise every plant step.",
+                env_options={"process_noise": 0.02, "measurement_noise": 0.05},
+            ),
+            Scenario(
+                "brake",
+                "Brake",
+                "The leader brakes at 3 m/s² for 2 s from t = 2 s, then recovers as hard for 2 s.",
+                env_options={"leader": "brake", "leader_amplitude": 3.0},
+            ),
+            Scenario(
+                "lossy",
+                "Lossy",
+                "Every requested link fails independently with probability 0.2 in each period.",
+                env_options={"link_loss": 0.2},
+            ),
+            Scenario(
+                "bursty",
+                "Bursty",
+                "Links fail in Gilbert–Elliott bursts: loss rate 0.2, mean outage 4 periods.",
+                env_options={"link_loss": 0.2, "link_burst": 4.0},
+            ),
+            Scenario(
+                "hetero",
+                "Hetero",
+                "Cars and trucks: engine time constants τ = 0.1, 0.5, 0.1, 0.5 s along the chain.",
+                config=PlatoonConfig(tau=(0.1, 0.5, 0.1, 0.5)),
+            ),
+            Scenario(
+                "chain6", "Chain6", "Six cars on the chain graph (5 links, 32 topologies).", PlatoonConfig(n_cars=6)
+            ),
+            Scenario(
+                "longlink8",
+                "LongLink8",
+                "Eight cars: the chain plus one long-range link {1, 8} that closes a ring (8 links, 256 topologies).",
+                PlatoonConfig(n_cars=8, links=chain_links(8) + ((1, 8),)),
+            ),
+            Scenario(
+                "costly",
+                "CostlyComm",
+                "The paper's platoon with communication 5 times as expensive (c = 12 per link per step).",
+                _PAPER.replace(link_cost=5 * _PAPER.link_cost),
+            ),
+        )
+    }
+)
 
 
 def names() -> list[str]:

@@ -58,19 +58,18 @@ def checksum(arrays: Mapping[str, np.ndarray], meta: Mapping[str, object]) -> st
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
+        h.update(a)  # the array's buffer: the bytes of a.tobytes(), without the copy
     rest = {k: v for k, v in meta.items() if k != "checksum"}
     h.update(json.dumps(rest, sort_keys=True, separators=(",", ":")).encode())
     return h.hexdigest()
 
 
-def write_npz(path: Path, arrays: Mapping[str, np.ndarray], *, compress: bool = False) -> None:
-    """``np.savez`` (``np.savez_compressed`` with ``compress``) to a temporary name in the same folder,
-    then renamed onto ``path``."""
+def write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """``np.savez`` to a temporary name in the same folder, then renamed onto ``path``."""
     tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
     try:
         with open(tmp, "wb") as fh:
-            (np.savez_compressed if compress else np.savez)(fh, **arrays)
+            np.savez(fh, **arrays)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

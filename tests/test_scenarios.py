@@ -211,7 +211,7 @@ def test_a_shipped_file_that_was_changed_is_refused_by_name(tmp_path, monkeypatc
     with zipfile.ZipFile(hetero.table_path) as zin, zipfile.ZipFile(bad, "w") as zout:
         for item in zin.infolist():
             raw = zin.read(item.filename)
-            if item.filename == "t0_Kx.npy":
+            if item.filename == "all_Kx_values.npy":
                 buf = io.BytesIO()
                 np.save(buf, np.load(io.BytesIO(raw)) * 1.0001)
                 raw = buf.getvalue()
@@ -232,12 +232,16 @@ def test_an_unreadable_shipped_file_is_named(tmp_path, monkeypatch):
         design_gains(PlatoonConfig.paper())
 
 
-def test_the_stacked_deflated_layout_round_trips(tmp_path, paper_table):
+def test_the_stacked_layout_round_trips_without_the_zeros(tmp_path, paper_table):
     flat = paper_table.save(tmp_path / "flat.npz")
-    packed = paper_table.save(tmp_path / "packed.npz", compress=True, stacked=True)
+    packed = paper_table.save(tmp_path / "packed.npz", stacked=True)
+    n = len(paper_table)
     with np.load(packed) as z:
-        assert sorted(z.files) == ["all_Kx", "all_Ku", "all_L", "all_P", "all_Pz", "masks", "meta"]
-        assert z["all_P"].shape == (len(paper_table), 28, 28)
+        assert len(z.files) == 3 + 3 * 5  # meta, masks, fingerprint, and three arrays per gain
+        assert z["all_P_shape"].tolist() == [n, 28, 28]
+        nonzero = sum(np.count_nonzero(g.P) for _, g in paper_table.items())
+        assert z["all_P_values"].shape == (nonzero,) and nonzero < n * 28 * 28  # block structure: zeros left out
+        assert z["all_P_nonzero"].shape == (-(-n * 28 * 28 // 8),)  # one bit per entry
     assert packed.stat().st_size < flat.stat().st_size
     a = GainTable.load(flat, PlatoonConfig.paper(), require_checksum=True)
     b = GainTable.load(packed, PlatoonConfig.paper(), require_checksum=True)  # re-verified in numpy
@@ -247,3 +251,37 @@ def test_the_stacked_deflated_layout_round_trips(tmp_path, paper_table):
         for name in ("Kx", "Ku", "L", "P", "Pz"):
             np.testing.assert_array_equal(getattr(g, name), getattr(h, name))
         assert (g.beta, g.sigma, g.margins, g.status) == (h.beta, h.sigma, h.margins, h.status)
+
+
+def test_a_stacked_file_whose_parts_disagree_is_refused(tmp_path, paper_table):
+    arrays = coalenv.gains.pack_stack("x", np.stack([g.P for _, g in paper_table.items()]))
+    np.testing.assert_array_equal(
+        coalenv.gains.unpack_stack("x", arrays), np.stack([g.P for _, g in paper_table.items()])
+    )
+    arrays["x_values"] = arrays["x_values"][:-1]
+    with pytest.raises(ValueError):
+        coalenv.gains.unpack_stack("x", arrays)
+
+
+def test_a_stacked_file_whose_fingerprint_member_disagrees_is_refused(tmp_path, paper_table):
+    import json
+
+    from coalenv.stagecache import checksum
+
+    path = paper_table.save(tmp_path / "packed.npz", stacked=True)
+    with np.load(path) as z:
+        arrays = {k: np.array(z[k]) for k in z.files if k != "meta"}
+        meta = json.loads(bytes(z["meta"]).decode())
+    assert bytes(arrays["fingerprint"]).decode() == paper_table.fingerprint
+    arrays["fingerprint"] = np.frombuffer(b"0" * 32, dtype=np.uint8)
+    meta["checksum"] = checksum(arrays, meta)  # a consistent file: only the fingerprint is wrong
+    with open(path, "wb") as fh:
+        np.savez(fh, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
+    with pytest.raises(GainTableError, match=re.escape(str(path)) + ": stored fingerprint does not match"):
+        GainTable.load(path)
+
+
+def test_the_registry_is_read_only():
+    with pytest.raises(TypeError):
+        SCENARIOS["mine"] = scenarios.get("paper").replace(name="mine")
+    assert scenarios.names() == list(SCENARIOS)
