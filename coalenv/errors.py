@@ -57,6 +57,8 @@ class MissingFileError(CoalenvError, FileNotFoundError):
 
 class MissingExtraError(CoalenvError, ImportError):
     """An optional dependency is not installed; the message says which extra to install."""
+class UnknownScenarioError(ConfigError):
+    """A scenario name that `coalenv.scenarios` does not know (the message lists the valid ones)."""
 
 
 class DesignError(CoalenvError, RuntimeError):
@@ -113,5 +115,6 @@ __all__ = [
     "SweepError",
     "UnknownKeyError",
     "UnknownNameError",
+    "UnknownScenarioError",
     "VerificationError",
 ]

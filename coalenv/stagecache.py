@@ -56,7 +56,7 @@ def checksum(arrays: Mapping[str, np.ndarray], meta: Mapping[str, object]) -> st
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
+        h.update(a)  # the array's buffer: the bytes of a.tobytes(), without the copy
     rest = {k: v for k, v in meta.items() if k != "checksum"}
     h.update(json.dumps(rest, sort_keys=True, separators=(",", ":")).encode())
     return h.hexdigest()
