@@ -57,6 +57,8 @@ class MissingFileError(CoalenvError, FileNotFoundError):
 
 class MissingExtraError(CoalenvError, ImportError):
     """An optional dependency is not installed; the message says which extra to install."""
+
+
 class UnknownScenarioError(ConfigError):
     """A scenario name that `coalenv.scenarios` does not know (the message lists the valid ones)."""
 

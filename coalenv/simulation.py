@@ -102,9 +102,7 @@ class EnvModel:
             phi_t[mask] = jump.Phi.T
             gram[mask, 0] = jump.Gx
             gram[mask, 1] = jump.Ge
-            for car in range(n):
-                wc = np.where(owner == car, w_all, 0.0)
-                gram_car[mask, car] = PeriodJump.build(a, T, wc, np.zeros(nxi)).Gx
+            gram_car[mask] = car_gramians(a, T, w_all, owner, n)
             # ρ_T = a ρ + b: a = β^T, b = rho_after(0) (the loop keeps the per-step rounding)
             r_a, r_b = 1.0, 0.0
             for _ in range(T):
@@ -145,6 +143,26 @@ class EnvModel:
     @property
     def n_xi(self) -> int:
         return self.amat.shape[1]
+
+
+def car_gramians(amat: np.ndarray, steps: int, weights: np.ndarray, owner: np.ndarray, n_cars: int) -> np.ndarray:
+    """Every car's own-cost Gramian over ``steps`` plant steps, ``(N, nξ, nξ)``:
+    ``Σ_{j<T} ξ_jᵀ diag(w_c) ξ_j = ξ_0ᵀ G_c ξ_0`` with ``w_c`` the stage weights of the
+    variables car ``c`` owns. One pass over the powers ``𝔸^j``: each car reads only its own
+    rows of them (the other rows carry zero weight)."""
+    n = amat.shape[0]
+    powers = np.empty((steps, n, n))
+    m = np.eye(n)
+    for j in range(steps):
+        powers[j] = m
+        m = amat @ m
+    out = np.empty((n_cars, n, n))
+    for car in range(n_cars):
+        rows = np.flatnonzero(owner == car)
+        y = powers[:, rows, :].reshape(-1, n)  # (T |rows|, nξ)
+        g = y.T @ (np.tile(weights[rows], steps)[:, None] * y)
+        out[car] = 0.5 * (g + g.T)
+    return out
 
 
 class _TableKey:

@@ -86,3 +86,28 @@ def test_switching_run_by_jumps_equals_step_loop(paper_table):
     assert jumps["J_x"] == pytest.approx(steps.J_x, rel=1e-9)
     assert jumps["J_e"] == pytest.approx(steps.J_e, rel=1e-9)
     assert jumps["comm"] == steps.comm
+
+
+def test_car_gramians_are_each_cars_period_gramian_and_add_up_to_the_whole():
+    """`car_gramians` (one pass over the powers) against `PeriodJump` with each car's weights alone."""
+    from coalenv.closedloop import PeriodJump, closed_loop_matrix, cost_weights, masked_plant
+    from coalenv.gains import design_gains
+    from coalenv.model import plant
+    from coalenv.simulation import EnvModel, car_gramians
+    from coalenv.topology import masks as topology_masks
+
+    table = design_gains()
+    cfg = table.config
+    model = EnvModel.for_table(table)
+    wx, we = cost_weights(cfg)
+    for mask, g in table.items():
+        mk = topology_masks(mask, cfg)
+        a = closed_loop_matrix(plant(cfg), *masked_plant(plant(cfg), mk["A"], mk["B"]), g.Kx, g.Ku, g.L)
+        got = car_gramians(a, cfg.period_steps, wx + we, model.owner, cfg.n_cars)
+        for car in range(cfg.n_cars):
+            w = np.where(model.owner == car, wx + we, 0.0)
+            ref = PeriodJump.build(a, cfg.period_steps, w, np.zeros_like(w)).Gx
+            np.testing.assert_allclose(got[car], ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+        whole = model.gram[mask, 0] + model.gram[mask, 1]
+        np.testing.assert_allclose(got.sum(axis=0), whole, rtol=1e-10, atol=1e-10 * np.abs(whole).max())
+        np.testing.assert_array_equal(model.gram_car[mask], got)
