@@ -6,8 +6,10 @@ coalitions, ``M_Λ``), `design` and `gains` (certified LMI gains), `closedloop`
 `experiment` (the paper's simulation).
 """
 
+from .bounds import ScheduleBound, best_schedule
 from .config import DesignOptions, PlatoonConfig
-from .design import DesignError, TopologyGains, VerificationError
+from .design import TopologyGains
+from .errors import DesignError, VerificationError
 from .gains import GainTable, GainTableError, design_gains
 
 __all__ = [
@@ -16,8 +18,10 @@ __all__ = [
     "GainTable",
     "GainTableError",
     "PlatoonConfig",
+    "ScheduleBound",
     "TopologyGains",
     "VerificationError",
+    "best_schedule",
     "design_gains",
     "parallel_env",
 ]

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from gymnasium import spaces
@@ -310,3 +310,46 @@ def certificate_bounds(rule, n_topologies: int, xhat: np.ndarray, u: np.ndarray,
     r = np.full(n_topologies, np.inf)
     r[rule.masks] = rule.costs(xhat, u, rho)
     return r
+
+
+class EpisodeRealization(NamedTuple):
+    """What the single env draws for one seeded episode: its initial condition and its disturbance."""
+
+    x0: np.ndarray
+    """True initial state, ``(3N,)``."""
+    xhat0: np.ndarray
+    """Initial estimate, ``(3N,)``."""
+    disturbance: Disturbance | None
+    """The whole horizon's leader input ``(S,)``, process noise ``(S, 3N)`` and measurement noise
+    ``(S, 2N)`` (None when off), ``S`` = periods x ``T``; None for an undisturbed episode."""
+
+
+def episode_realization(
+    config: PlatoonConfig, options: EnvOptions | dict | None, seed: int, reset_options: dict | None = None
+) -> EpisodeRealization:
+    """The initial condition and disturbance that ``env.reset(seed=seed, options=reset_options)`` draws.
+
+    Reproduces the draws of ``gym.make("coalenv/Platoon-v0", config=config, options=options)``
+    (and of ``coalenv/PlatoonShielded-v0``, which wraps it): the env's generator is seeded by
+    ``seed``, the initial state is drawn from it unless ``reset_options`` set it, then every
+    period draws its disturbance (`draw_disturbance`) in order. The draws do not depend on the
+    actions, so one realization serves every schedule; the periods are those up to the horizon
+    (an episode that diverges stops using them early).
+    """
+    from gymnasium.utils import seeding
+
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"seed: expected an integer >= 0 but found {seed!r}")
+    opts = make_options(options, {})
+    rng, _ = seeding.np_random(int(seed))
+    given = check_reset_options(reset_options, config)
+    x0, xhat0 = given if given is not None else sample_initial_state(rng, config, opts)
+    if not opts.disturbed:
+        return EpisodeRealization(np.array(x0, dtype=float), np.array(xhat0, dtype=float), None)
+    T = config.period_steps
+    periods = int(math.ceil(horizon_steps_of(config, opts) / T))
+    draws = [draw_disturbance(rng, config, opts, j * T) for j in range(periods)]
+    a0 = np.concatenate([d[0] for d in draws])
+    w = np.concatenate([d[1] for d in draws]) if opts.process_noise > 0 else None
+    v = np.concatenate([d[2] for d in draws]) if opts.measurement_noise > 0 else None
+    return EpisodeRealization(np.array(x0, dtype=float), np.array(xhat0, dtype=float), Disturbance(a0, w, v))
