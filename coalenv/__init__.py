@@ -6,6 +6,7 @@ coalitions, ``M_Λ``), `design` and `gains` (certified LMI gains), `closedloop`
 `experiment` (the paper's simulation).
 """
 
+from .bounds import ScheduleBound, best_schedule
 from .config import DesignOptions, PlatoonConfig
 from .design import TopologyGains
 from .errors import CoalenvError, ConfigError, DesignError, GainTableError, UnknownKeyError, VerificationError
@@ -19,9 +20,11 @@ __all__ = [
     "GainTable",
     "GainTableError",
     "PlatoonConfig",
+    "ScheduleBound",
     "TopologyGains",
     "UnknownKeyError",
     "VerificationError",
+    "best_schedule",
     "design_gains",
     "parallel_env",
 ]

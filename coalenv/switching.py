@@ -263,6 +263,15 @@ def budget_allows(r_now: float, r_new: float, spent: float, budget: float, r0: f
         return True, spent
     if not math.isfinite(r_new):
         return False, spent
+
+
+def budget_allows_batch(r_now, r_new, spent, cap):
+    """`budget_allows` for arrays (one decision per entry, broadcast), with ``cap = budget * r0``
+    (``inf`` for an infinite budget): ``(allowed, new_spent)``, the same rule entry by entry."""
+    r_new = np.asarray(r_new, dtype=float)
+    inc = r_new - r_now
+    ok = (r_new <= r_now) | (np.isfinite(r_new) & (spent + inc <= cap))
+    return ok, np.where(ok, spent + np.maximum(inc, 0.0), spent)
     if budget == math.inf:
         return True, spent + (r_new - r_now)
     new_spent = spent + (r_new - r_now)
