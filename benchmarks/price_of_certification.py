@@ -51,6 +51,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--runs", default=str(ROOT / "benchmarks" / "runs" / "price_of_certification"))
     ap.add_argument("--skip-train", action="store_true", help="evaluate the runs already in --runs")
+    ap.add_argument("--train-only", action="store_true", help="train, do not evaluate (to train budgets in parallel)")
     args = ap.parse_args()
     budgets = [float(b) for b in args.budgets.split(",")]
     runs = Path(args.runs)
@@ -80,6 +81,8 @@ def main() -> None:
                 print(f"trained B={budget_label(b)} seed {seed} in {time.perf_counter() - t0:.0f} s", flush=True)
             trained.setdefault(b, []).append(out)
     train_s = time.perf_counter() - t_train
+    if args.train_only:
+        return
     names = ["lmi", "hindsight"] + [f"hindsight:{budget_label(b)}" for b in budgets]
     names += [str(p) for b in budgets for p in trained[b]]
     t0 = time.perf_counter()
