@@ -52,13 +52,15 @@ def main() -> None:
     ap.add_argument("--runs", default=str(ROOT / "benchmarks" / "runs" / "price_of_certification"))
     ap.add_argument("--skip-train", action="store_true", help="evaluate the runs already in --runs")
     ap.add_argument("--train-only", action="store_true", help="train, do not evaluate (to train budgets in parallel)")
+    ap.add_argument("--no-ppo", action="store_true", help="the certified bounds only (no training)")
     args = ap.parse_args()
     budgets = [float(b) for b in args.budgets.split(",")]
     runs = Path(args.runs)
     trained: dict[float, list[Path]] = {}
     t_train = time.perf_counter()
     for b in budgets:
-        for seed in args.seeds:
+        trained[b] = []
+        for seed in [] if args.no_ppo else args.seeds:
             out = runs / f"ppo_B{budget_label(b)}_{seed}"
             if not args.skip_train:
                 shutil.rmtree(out, ignore_errors=True)
@@ -79,7 +81,7 @@ def main() -> None:
                     argv=["python", "benchmarks/price_of_certification.py", *sys.argv[1:]],
                 )
                 print(f"trained B={budget_label(b)} seed {seed} in {time.perf_counter() - t0:.0f} s", flush=True)
-            trained.setdefault(b, []).append(out)
+            trained[b].append(out)
     train_s = time.perf_counter() - t_train
     if args.train_only:
         return
@@ -100,7 +102,8 @@ def main() -> None:
         "# The price of certification",
         "",
         f"Command: `python benchmarks/price_of_certification.py --budgets {args.budgets} "
-        f"--seeds {' '.join(map(str, args.seeds))} --timesteps {args.timesteps} --episodes {args.episodes}`",
+        f"--seeds {' '.join(map(str, args.seeds))} --timesteps {args.timesteps} --episodes {args.episodes}"
+        + (" --no-ppo`" if args.no_ppo else "`"),
         "",
         f"Machine: {os.cpu_count()} cores, Python {platform.python_version()}, {time.strftime('%Y-%m-%d')}; "
         f"training took {train_s:.0f} s, evaluation (bounds included) {eval_s:.0f} s. Every row ran on the same "
@@ -117,12 +120,15 @@ def main() -> None:
         cert = pol[f"hindsight:{budget_label(b)}"]
         ppo = [pol[lb] for lb in labels[b]]
         ppo_means = [p["total"]["mean"] for p in ppo]
-        regret = statistics.mean(p["regret_vs_bound"]["relative"] for p in ppo)
         gap = max(e["gap"] for e in cert["per_episode"])
-        lines.append(
-            f"| {budget_label(b)} | {rel(cert['total']['mean'])} | {100 * gap:.3f} % | "
-            f"{rel(statistics.mean(ppo_means))} | {', '.join(rel(m) for m in ppo_means)} | {100 * regret:+.2f} % |"
-        )
+        if ppo:
+            regret = statistics.mean(p["regret_vs_bound"]["relative"] for p in ppo)
+            ppo_cells = (
+                f"{rel(statistics.mean(ppo_means))} | {', '.join(rel(m) for m in ppo_means)} | {100 * regret:+.2f} %"
+            )
+        else:
+            ppo_cells = "not run | - | -"
+        lines.append(f"| {budget_label(b)} | {rel(cert['total']['mean'])} | {100 * gap:.3f} % | {ppo_cells} |")
         rows.append(
             {
                 "budget": b,
@@ -132,13 +138,24 @@ def main() -> None:
                 "ppo_regret_vs_free_bound": [p["regret_vs_bound"]["relative"] for p in ppo],
             }
         )
-    reach = [r["budget"] for r in rows if r["budget"] <= 0.1 and statistics.mean(r["ppo_vs_lmi"]) <= -0.03]
+    reach = [
+        r["budget"]
+        for r in rows
+        if r["ppo_vs_lmi"] and r["budget"] <= 0.1 and statistics.mean(r["ppo_vs_lmi"]) <= -0.03
+    ]
+    cert_reach = [r["budget"] for r in rows if r["certified_bound_vs_lmi"] <= -0.03]
     lines += [
         "",
         (
             f"Smallest B <= 0.1 at which shielded PPO is >= 3 % below the LMI switcher: {budget_label(min(reach))}."
             if reach
-            else "No B <= 0.1 let shielded PPO reach 3 % below the LMI switcher in this run."
+            else "No B <= 0.1 let shielded PPO reach 3 % below the LMI switcher in this run"
+            + (" (PPO was not trained: --no-ppo)." if args.no_ppo else ".")
+        ),
+        (
+            f"Smallest B whose certified bound is >= 3 % below the LMI switcher: {budget_label(min(cert_reach))}."
+            if cert_reach
+            else "No budget's certified bound is 3 % below the LMI switcher."
         ),
         "",
     ]
@@ -152,7 +169,8 @@ def main() -> None:
     fig, ax = plt.subplots(figsize=(6, 3.6))
     xs = list(range(len(budgets)))
     ax.plot(xs, [100 * r["certified_bound_vs_lmi"] for r in rows], "o-", label="certified bound (hindsight:B)")
-    ax.plot(xs, [100 * statistics.mean(r["ppo_vs_lmi"]) for r in rows], "s-", label="PPO behind the shield")
+    if not args.no_ppo:
+        ax.plot(xs, [100 * statistics.mean(r["ppo_vs_lmi"]) for r in rows], "s-", label="PPO behind the shield")
     ax.axhline(100 * (free["total"]["mean"] / lmi - 1), color="k", ls="--", lw=1, label="free bound")
     ax.axhline(0, color="gray", lw=0.8)
     ax.set_xticks(xs, [budget_label(b) for b in budgets])
