@@ -53,8 +53,10 @@ def main() -> None:
     ap.add_argument("--skip-train", action="store_true", help="evaluate the runs already in --runs")
     ap.add_argument("--train-only", action="store_true", help="train, do not evaluate (to train budgets in parallel)")
     ap.add_argument("--no-ppo", action="store_true", help="the certified bounds only (no training)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "price_of_certification.md"))
     args = ap.parse_args()
     budgets = [float(b) for b in args.budgets.split(",")]
+    out_default = Path(args.out) == ROOT / "benchmarks" / "results" / "price_of_certification.md"
     runs = Path(args.runs)
     trained: dict[float, list[Path]] = {}
     t_train = time.perf_counter()
@@ -103,7 +105,9 @@ def main() -> None:
         "",
         f"Command: `python benchmarks/price_of_certification.py --budgets {args.budgets} "
         f"--seeds {' '.join(map(str, args.seeds))} --timesteps {args.timesteps} --episodes {args.episodes}"
-        + (" --no-ppo`" if args.no_ppo else "`"),
+        + (" --no-ppo" if args.no_ppo else "")
+        + ("" if out_default else f" --out {args.out}")
+        + "`",
         "",
         f"Machine: {os.cpu_count()} cores, Python {platform.python_version()}, {time.strftime('%Y-%m-%d')}; "
         f"training took {train_s:.0f} s, evaluation (bounds included) {eval_s:.0f} s. Every row ran on the same "
@@ -159,7 +163,7 @@ def main() -> None:
         ),
         "",
     ]
-    out = ROOT / "benchmarks" / "results" / "price_of_certification.md"
+    out = Path(args.out)
     write_text(out, "\n".join(lines) + "\n")
     write_json(out.with_suffix(".json"), {"rows": rows, "lmi_mean": lmi, "free_bound_mean": free["total"]["mean"]})
 
