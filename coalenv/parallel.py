@@ -138,6 +138,8 @@ class PlatoonParallelEnv(ParallelEnv):
         self._valid = self.model.valid.tolist()
         self._labels = list(self.model.labels)  # one row per topology: indexing a list is cheaper
         self._links, self._within = link_channel(self.options, self.model.valid, self.config.n_links)
+        self._disturbed = self.options.disturbed
+        self._info_certificate = self.options.info_certificate
         self._n_cars = self.config.n_cars
         # half of each own link's cost over a period, per topology and car
         self._link_half = 0.5 * cfg.link_cost * cfg.period_steps * self._own_link_count
@@ -317,11 +319,11 @@ class PlatoonParallelEnv(ParallelEnv):
                 )
             mask, requested = int(c.topology[0]), mask
         cert = None
-        if self.options.info_certificate:
+        if self._info_certificate:
             r = self._certificate_bounds()
             cert = (r, bool(r[mask] <= r[c.topology[0]]))
         dist = None
-        if self.options.disturbed:
+        if self._disturbed:
             dist = disturbance_for([self.np_random], self.config, self.options, c.k[:1])
         charged = mask
         if self._links is not None:  # the certified topology within the requested links that are up

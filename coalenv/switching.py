@@ -264,6 +264,13 @@ def budget_allows(r_now: float, r_new: float, spent: float, budget: float, r0: f
     if not math.isfinite(r_new):
         return False, spent
 
+    if budget == math.inf:
+        return True, spent + (r_new - r_now)
+    new_spent = spent + (r_new - r_now)
+    if new_spent <= budget * r0:
+        return True, new_spent
+    return False, spent
+
 
 def budget_allows_batch(r_now, r_new, spent, cap):
     """`budget_allows` for arrays (one decision per entry, broadcast), with ``cap = budget * r0``
@@ -272,12 +279,6 @@ def budget_allows_batch(r_now, r_new, spent, cap):
     inc = r_new - r_now
     ok = (r_new <= r_now) | (np.isfinite(r_new) & (spent + inc <= cap))
     return ok, np.where(ok, spent + np.maximum(inc, 0.0), spent)
-    if budget == math.inf:
-        return True, spent + (r_new - r_now)
-    new_spent = spent + (r_new - r_now)
-    if new_spent <= budget * r0:
-        return True, new_spent
-    return False, spent
 
 
 def worst_case_ellipsoid_reference(
