@@ -144,6 +144,8 @@ def train(
     hp.pop("n_envs", None)
     policy = hp.pop("policy", "MlpPolicy")
     out = Path(out)
+    if empty_buffer and not resume:
+        raise ConfigError("--empty-buffer: only with --resume (a fresh run starts with an empty buffer anyway)")
     if resume and latest_checkpoint(out) is None:
         raise NoCheckpointError(f"--resume: no checkpoint in {out / 'checkpoints'}")
     _check_fresh(out, resume)

@@ -448,3 +448,12 @@ def test_an_interrupted_write_leaves_the_old_file_whole(tmp_path, monkeypatch, p
         atomic.save_figure(fig, png)
     plt.close(fig)
     assert png.read_bytes() == good and listing() == ["doc.json", "f.png", "t.npz"]
+
+
+def test_empty_buffer_without_resume_is_refused(tmp_path, capsys):
+    """A flag that would do nothing is an error, not a silent no-op."""
+    argv = ["train", "--algo", "dqn", "--timesteps", "64", "--out", str(tmp_path / "r"), "--empty-buffer"]
+    assert main(argv) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "--empty-buffer" in line and "--resume" in line, line
+    assert not (tmp_path / "r").exists()
