@@ -35,8 +35,7 @@ import numpy as np
 
 from coalenv.atomic import save_figure, write_json, write_text
 from coalenv.errors import ConfigError, DesignError
-
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "RAYON_NUM_THREADS")
+from coalenv.threads import THREAD_VARS
 
 
 def _design_in_fresh_process(n: int, processes: int) -> dict[str, Any]:

@@ -28,11 +28,11 @@ from typing import Any
 import yaml
 
 from coalenv.atomic import write_text
+from coalenv.threads import THREAD_VARS
 
 from .spec import Trial
 
 #: Thread counts of the numerical libraries, set to 1 in every trial (a trial has one CPU).
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "RAYON_NUM_THREADS")
 
 #: What a trial runs: ``fn(trial, folder)`` writes into ``folder`` and returns
 #: ``{"metrics": {...}, "timings": {...}}``; `train_and_evaluate` unless a test replaces it.
