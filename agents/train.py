@@ -269,8 +269,8 @@ def _train_held(spec: _RunSpec, resume, progress, eval_freq, checkpoint_freq, ar
     stop = _interrupt_callback()
     callbacks = CallbackList([c for c in (ckpt_cb, eval_cb, stop) if c is not None])
     remaining = max(0, timesteps - done)
-    # Ctrl-C stops cleanly; a handler can only be set from the main thread (a Ray Tune trial runs
-    # its function in another thread, and is stopped by Tune)
+    # Ctrl-C stops cleanly; a handler can only be set from the main thread (train() called from
+    # another thread, as a library, keeps the caller's handling)
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.getsignal(signal.SIGINT)
     if main_thread:
