@@ -117,22 +117,24 @@ def n6_block(episodes: int, lines: list[str]) -> None:
         "| options | certificate | worst case | times | max gap | exact | bound vs LMI (mean) |",
         "|---|---|---|---|---|---|---|",
     ]
-    for label, opts in OPTION_SETS[:2]:
-        for cert, wc in ((None, "box"), ("paper", "ellipsoid"), ("paper", "box")):
-            o = {**opts, "worst_case": wc}
-            times, gaps, rel, exact = [], [], [], 0
-            for s in range(episodes):
-                b = hindsight_bound(table, o, s, certificate=cert)
-                times.append(b.seconds)
-                gaps.append(b.gap)
-                rel.append(b.cost / lmi_cost(table, o, s) - 1.0)
-                exact += b.exact
-            row = (
-                f"| {label} | {cert_name(cert)} | {wc} | {', '.join(f'{t:.2f}' for t in times)} s | "
-                f"{max(gaps):.1e} | {exact}/{episodes} | {np.mean(rel):+.2%} |"
-            )
-            lines.append(row)
-            print(row, flush=True)
+    # the box at N = 6 costs 88 ms per evaluation of r: certified with the box only undisturbed
+    runs = [(OPTION_SETS[0], c, w) for c, w in ((None, "box"), ("paper", "ellipsoid"), ("paper", "box"))]
+    runs += [(OPTION_SETS[1], c, w) for c, w in ((None, "box"), ("paper", "ellipsoid"))]
+    for (label, opts), cert, wc in runs:
+        o = {**opts, "worst_case": wc}
+        times, gaps, rel, exact = [], [], [], 0
+        for s in range(episodes):
+            b = hindsight_bound(table, o, s, certificate=cert)
+            times.append(b.seconds)
+            gaps.append(b.gap)
+            rel.append(b.cost / lmi_cost(table, o, s) - 1.0)
+            exact += b.exact
+        row = (
+            f"| {label} | {cert_name(cert)} | {wc} | {', '.join(f'{t:.2f}' for t in times)} s | "
+            f"{max(gaps):.1e} | {exact}/{episodes} | {np.mean(rel):+.2%} |"
+        )
+        lines.append(row)
+        print(row, flush=True)
     lines.append("")
 
 

@@ -446,33 +446,47 @@ def _touching_lower(forms: np.ndarray, z: np.ndarray, slack: float) -> np.ndarra
     delta = slack * max(float(vals[s]), 0.0) + 1e-12 * max(1.0, float(vals[s]))
     dm = forms - forms[s]
     dz = dm @ z  # (K, m)
-    a = dz @ z + delta  # zᵀDz + δ >= δ > 0
     pdz = dz - np.outer(dz @ z, z) / zz  # Π D z
     pi = np.eye(z.size) - np.outer(z, z) / zz
-    pdp = pi @ dm @ pi
-    need = _sym(np.einsum("ki,kj->kij", pdz, pdz) / a[:, None, None] - pdp)
+    need = _sym(np.einsum("ki,kj->kij", pdz, pdz) / (dz @ z + delta)[:, None, None] - pi @ dm @ pi)
     w, v = np.linalg.eigh(need)
     b = np.einsum("kij,kj,klj->il", v, np.maximum(w, 0.0), v)
-    low = forms[s] - delta * np.outer(z, z) / zz**2 - pi @ b @ pi
-    low = _sym(low)
+    low = _sym(forms[s] - delta * np.outer(z, z) / zz**2 - pi @ b @ pi)
     gap = float(np.linalg.eigvalsh(forms - low)[:, 0].min())
     shift = max(0.0, -gap) + ROUNDOFF * 1e-3 * float(np.abs(forms).max())
     return low - shift * np.eye(z.size)
 
 
-def _touching_chain(model: _Model, ep: _Episode, states: np.ndarray, slack: float) -> np.ndarray:
-    """Lower bounds ``P_j`` on the whole cost to go (links included), each tight near ``states[j]``.
+def _homogeneous(form, n: int) -> np.ndarray:
+    """A ``(S, l, k)`` form as the matrix of ``[1; ξ]``."""
+    s, lin, k = form
+    out = np.zeros((n + 1, n + 1))
+    out[1:, 1:] = s
+    out[0, 0] = k
+    if lin is not None:
+        out[0, 1:] = out[1:, 0] = lin
+    return out
 
-    Built backwards: ``P_H = 0``, ``P_j ⪯ Q_σ + F_σᵀ P_{j+1} F_σ`` for every topology
-    (`_touching_lower` at ``[1; states[j]]``), so ``[1; ξ]ᵀP_j[1; ξ]`` bounds the cost to go
-    of every tail schedule from every state, however far from ``states[j]`` (there it is loose).
+
+def _touching_chain(model: _Model, ep: _Episode, states: np.ndarray, slack: float) -> np.ndarray:
+    """Lower bounds ``T_j`` on the whole cost to go (links included), each tight near ``states[j]``.
+
+    Built backwards: ``T_H = 0``, ``T_j ⪯ Q_σ + F_σᵀ T_{j+1} F_σ`` for every topology
+    (`_touching_lower` at ``[1; states[j]]``), so ``[1; ξ]ᵀT_j[1; ξ]`` bounds the cost to go of
+    every tail schedule from every state, however far from ``states[j]`` (there it is loose).
+    A chain of touching forms can compound their looseness away from their points; where
+    ``T_j`` falls below the state-cost chain of `_Episode` at ``states[j]``, that chain (also a
+    valid bound) takes its place. Shape ``(H + 1, n + 1, n + 1)``.
     """
     H, n = ep.H, model.n
     out = np.zeros((H + 1, n + 1, n + 1))
     for j in range(H - 1, -1, -1):
         q, f = _period_maps(model, ep, j)
-        forms = _sym(q + np.swapaxes(f, 1, 2) @ out[j + 1] @ f)
-        out[j] = _touching_lower(forms, np.concatenate([[1.0], states[j]]), slack)
+        z = np.concatenate([[1.0], states[j]])
+        out[j] = _touching_lower(_sym(q + np.swapaxes(f, 1, 2) @ out[j + 1] @ f), z, slack)
+        fallback = _homogeneous(ep.lb[j], n)
+        if z @ out[j] @ z < z @ fallback @ z:
+            out[j] = fallback
     return out
 
 
@@ -485,6 +499,13 @@ def _form_value(form, x: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ search
+def _split(lb: np.ndarray, best: float, shrink: float) -> tuple[np.ndarray, float]:
+    """Nodes to keep (``lb · shrink < best``) and the least bound of those dropped without proof."""
+    keep = lb * shrink < best
+    drop = ~keep & (lb < best)
+    return keep, (float(lb[drop].min()) if np.any(drop) else math.inf)
+
+
 class _Search:
     """The level-by-level branch and bound of one episode (see the module docstring)."""
 
@@ -524,22 +545,24 @@ class _Search:
             out[i] = r
         return out
 
-    def tail_bound(self, j: int, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-        """``(bound, v0, L)`` of the cost to go from period ``j`` at states ``x``."""
+    def tail_bound(self, j: int, x: np.ndarray):
+        """``(bound, v0, link)`` of the cost to go from period ``j`` at states ``x``: ``v0`` the
+        cost of ``Λ0`` to the end, ``link`` a bound on the tails with a link (None without ``Λ0``)."""
         m, ep = self.m, self.ep
         lp = np.maximum(_form_value(ep.lb[j], x), 0.0)
         if m.i0 is None:
-            v0 = None
+            v0, link = None, None
             tb = lp + (ep.H - j) * m.c_min
         else:
             v0 = _form_value(ep.v0[j], x)
-            tb = np.minimum(v0, m.c_link + lp)
+            link = m.c_link + lp
+            tb = np.minimum(v0, link)
         if ep.touching is not None:
             forms = ep.touching[:, j]  # (C, n + 1, n + 1)
             t = np.einsum("ci,bi->bc", forms[:, 0, 1:], x)
             vals = forms[:, 0, 0][None] + 2.0 * t + np.einsum("bi,cij,bj->bc", x, forms[:, 1:, 1:], x)
             tb = np.maximum(tb, vals.max(axis=1))
-        return tb, v0, lp
+        return tb, v0, link
 
     def allowed(self, x, rho, cur, spent):
         """``(allowed (B, K), spent after (B, K))`` at the nodes' decisions."""
@@ -565,28 +588,23 @@ class _Search:
         spent = np.zeros(1)
         parents: list[np.ndarray] = [np.array([-1])]
         acts: list[np.ndarray] = [np.array([-1])]
-        bound_lb = math.inf  # least bound of a node dropped without proof
-        exact = True
+        bound_lb = math.inf  # least bound of a node dropped without proof (inf: the search is exact)
         nodes = 0
         best_at: tuple[str, int, int] | None = None
         shrink = 1.0 + rel_gap
-        tb, v0, lp = self.tail_bound(0, x)
+        tb, v0, link = self.tail_bound(0, x)
         for j in range(H):
-            lb = g + tb
-            keep = lb * shrink < best
-            drop = ~keep & (lb < best)
-            if np.any(drop):
-                bound_lb = min(bound_lb, float(lb[drop].min()))
-                exact = False
+            keep, dropped = _split(g + tb, best, shrink)
+            bound_lb = min(bound_lb, dropped)
             idx = np.flatnonzero(keep)
             if idx.size == 0:
                 break
             x, g, rho, cur, spent = x[idx], g[idx], rho[idx], cur[idx], spent[idx]
             v0 = None if v0 is None else v0[idx]
-            lp = lp[idx]
+            link = None if link is None else link[idx]
             ok, after = self.allowed(x, rho, cur, spent)
             if m.i0 is not None:
-                closed = ok[:, m.i0] & (v0 <= m.c_link + lp)
+                closed = ok[:, m.i0] & (v0 <= link)
                 if np.any(closed):
                     vals = np.where(closed, g + v0, np.inf)
                     i = int(np.argmin(vals))
@@ -613,15 +631,11 @@ class _Search:
                 bi, ki = np.nonzero(ok[sl])
                 cx, cg = y[bi, ki], gc[bi, ki]
                 if j + 1 == H:
-                    ctb, cv0, clp = np.zeros(bi.size), None, np.zeros(bi.size)
+                    ctb, cv0, clink = np.zeros(bi.size), None, None
                 else:
-                    ctb, cv0, clp = self.tail_bound(j + 1, cx)
-                clb = cg + ctb
-                ck = clb * shrink < best
-                cd = ~ck & (clb < best)
-                if np.any(cd):
-                    bound_lb = min(bound_lb, float(clb[cd].min()))
-                    exact = False
+                    ctb, cv0, clink = self.tail_bound(j + 1, cx)
+                ck, dropped = _split(cg + ctb, best, shrink)
+                bound_lb = min(bound_lb, dropped)
                 sel = np.flatnonzero(ck)
                 bi_s, ki_s = bi[sel], ki[sel]
                 keep_parts.append(
@@ -634,14 +648,14 @@ class _Search:
                         a + bi_s,  # position among this level's open rows
                         ctb[sel],
                         None if cv0 is None else cv0[sel],
-                        clp[sel],
+                        None if clink is None else clink[sel],
                     )
                 )
             cols = list(zip(*keep_parts))
             x, g, rho, cur, spent, par = (np.concatenate(c) for c in cols[:6])
             tb = np.concatenate(cols[6])
             v0 = None if cols[7][0] is None else np.concatenate(cols[7])
-            lp = np.concatenate(cols[8])
+            link = None if cols[8][0] is None else np.concatenate(cols[8])
             # parents index this level's open rows; map them to the level's kept rows
             parents.append(idx[par])
             acts.append(cur.copy())
@@ -649,10 +663,10 @@ class _Search:
                 order = np.argsort(g + tb, kind="stable")
                 cut = order[max_frontier:]
                 bound_lb = min(bound_lb, float((g + tb)[cut].min()))
-                exact = False
                 order = np.sort(order[:max_frontier])
-                x, g, rho, cur, spent, tb, lp = (a_[order] for a_ in (x, g, rho, cur, spent, tb, lp))
+                x, g, rho, cur, spent, tb = (a_[order] for a_ in (x, g, rho, cur, spent, tb))
                 v0 = None if v0 is None else v0[order]
+                link = None if link is None else link[order]
                 parents[-1], acts[-1] = parents[-1][order], acts[-1][order]
             if j + 1 == H and x.shape[0]:
                 i = int(np.argmin(g))
@@ -670,7 +684,7 @@ class _Search:
             path = acts_rev[::-1]
             if kind == "close":
                 path += [m.i0] * (H - j)
-        return best, path, min(bound_lb, best), exact, nodes
+        return best, path, min(bound_lb, best), bound_lb == math.inf, nodes
 
 
 # --------------------------------------------------------------- the model cost
