@@ -52,11 +52,14 @@ The search
 ----------
 Level by level (one period per level, all nodes of a level as numpy rows):
 a node survives when ``g + bound < incumbent / (1 + rel_gap)`` (``g`` the cost so
-far). The incumbent starts from the LMI switcher's schedule (certified for
-every certificate) and a bound-guided beam; the lower bound returned is the
-minimum of the final incumbent and of the bounds of every node dropped
-without being proved worse (by ``rel_gap`` or by ``max_frontier``), and is never
-above ``diverge_penalty`` (a schedule that diverges costs at least that).
+far). With a certificate the incumbent starts as the LMI switcher's schedule
+(it never raises ``r``, so every certificate allows it). The first pass is a
+bound-guided beam; each later pass is four times wider, seeded with the best
+schedule so far, until one drops no node without proof (exact) or reaches
+``max_frontier``. The lower bound returned is the minimum of the final incumbent
+and of the bounds of every node dropped without being proved worse (by
+``rel_gap`` or by ``max_frontier``), and is never above ``diverge_penalty`` (a
+schedule that diverges costs at least that).
 """
 
 from __future__ import annotations
