@@ -144,6 +144,10 @@ def test_a_node_killed_mid_sweep_has_its_trial_run_again(tmp_path, cluster):
         assert (tmp_path / "sw" / "trials" / tid / "train" / "model.zip").is_file()
     on_disk = json.loads((tmp_path / "sw" / "trials" / next(iter(killed)) / "result.json").read_text())
     assert on_disk["attempts"] == 2 and on_disk["status"] == "finished"
+    # the cluster's view of the killed node lags its death by Ray's health-check period: wait for it
+    deadline = time.monotonic() + 90
+    while any(n["NodeID"] != head for n in ray.nodes() if n["Alive"]) and time.monotonic() < deadline:
+        time.sleep(0.5)
     assert [n for n in ray.nodes() if n["Alive"]] and all(n["NodeID"] == head for n in ray.nodes() if n["Alive"])
 
 
