@@ -22,6 +22,7 @@ from .episode import (  # noqa: F401  (re-exported: the env's options and episod
     check_reset_options,
     draw_disturbance,
     draw_initial_uniforms,
+    draw_period,
     horizon_steps_of,
     initial_from_uniforms,
     leader_profile,
@@ -220,7 +221,7 @@ class PlatoonEnv(gym.Env):
         self._valid = self.model.valid.tolist()
         self._labels = list(self.model.labels)  # one row per topology: indexing a list is cheaper
         self._links, self._within = link_channel(opts, self.model.valid, cfg.n_links)
-        self._disturbed = opts.disturbed
+        self._draws = opts.disturbed or self._links is not None
         self._info_certificate = opts.info_certificate
         self._reward_scale = opts.reward_scale
         self._rule = None
@@ -299,15 +300,13 @@ class PlatoonEnv(gym.Env):
             r = self.certificate_bounds()
             cert = (r, bool(r[mask] <= r[c.topology[0]]))
         dist = None
-        if self._disturbed:
-            from .episode import disturbance_for
-
-            dist = disturbance_for([self.np_random], self.config, self.options, c.k[:1])
         charged = None
         failed = 0
-        if self._links is not None:  # the certified topology within the requested links that are up
-            applied = self._within[mask & self._links.draw(self.np_random)]
-            if applied != mask:
+        if self._draws:
+            dist, applied = draw_period(
+                self.np_random, self.config, self.options, c.k.item(0), mask, self._links, self._within
+            )
+            if applied != mask:  # links were down: the requested ones are charged
                 charged, failed, mask = mask, mask & ~applied, applied
         res = c.advance_one(mask, dist, charged=charged)
         obs = self._finish_obs(res.outputs, res.rho, res.k, mask)

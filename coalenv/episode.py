@@ -290,6 +290,22 @@ def link_channel(opts: EnvOptions, valid: np.ndarray, n_links: int) -> tuple[Lin
     return LinkChannel(opts.link_loss, opts.link_burst, n_links), within.tolist()
 
 
+def draw_period(
+    rng: np.random.Generator,
+    config: PlatoonConfig,
+    opts: EnvOptions,
+    k: int,
+    mask: int,
+    links: LinkChannel | None,
+    within: list[int],
+) -> tuple[Disturbance | None, int]:
+    """One env's draws for the period starting at plant step ``k``, in their one order: the
+    disturbance (None when undisturbed), then the links; returns it and the topology applied
+    for the requested ``mask`` (the certified one within its links that are up)."""
+    dist = disturbance_for([rng], config, opts, [k]) if opts.disturbed else None
+    return dist, (mask if links is None else within[mask & links.draw(rng)])
+
+
 def disturbance_for(rngs: list[np.random.Generator], config: PlatoonConfig, opts: EnvOptions, ks) -> Disturbance:
     """One period's `Disturbance` for several platoons, each drawn from its own generator."""
     draws = [draw_disturbance(rng, config, opts, int(k)) for rng, k in zip(rngs, ks)]

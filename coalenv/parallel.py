@@ -23,7 +23,7 @@ from .episode import (
     EnvOptions,
     certificate_bounds,
     check_reset_options,
-    disturbance_for,
+    draw_period,
     link_channel,
     make_core,
     sample_initial_state,
@@ -138,7 +138,7 @@ class PlatoonParallelEnv(ParallelEnv):
         self._valid = self.model.valid.tolist()
         self._labels = list(self.model.labels)  # one row per topology: indexing a list is cheaper
         self._links, self._within = link_channel(self.options, self.model.valid, self.config.n_links)
-        self._disturbed = self.options.disturbed
+        self._draws = self.options.disturbed or self._links is not None
         self._info_certificate = self.options.info_certificate
         self._n_cars = self.config.n_cars
         # half of each own link's cost over a period, per topology and car
@@ -323,11 +323,11 @@ class PlatoonParallelEnv(ParallelEnv):
             r = self._certificate_bounds()
             cert = (r, bool(r[mask] <= r[c.topology[0]]))
         dist = None
-        if self._disturbed:
-            dist = disturbance_for([self.np_random], self.config, self.options, c.k[:1])
         charged = mask
-        if self._links is not None:  # the certified topology within the requested links that are up
-            mask = self._within[mask & self._links.draw(self.np_random)]
+        if self._draws:  # links that are down leave the requested ones charged
+            dist, mask = draw_period(
+                self.np_random, self.config, self.options, c.k.item(0), mask, self._links, self._within
+            )
         res = c.advance_one(mask, dist, car_costs=True, charged=None if charged == mask else charged)
         obs = self._observations(res.outputs, mask, res.rho, res.k)
         self.topology_history.append(mask)
