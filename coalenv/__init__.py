@@ -6,7 +6,6 @@ coalitions, ``M_Λ``), `design` and `gains` (certified LMI gains), `closedloop`
 `experiment` (the paper's simulation).
 """
 
-from .bounds import ScheduleBound, best_schedule
 from .config import DesignOptions, PlatoonConfig
 from .design import TopologyGains
 from .errors import CoalenvError, ConfigError, DesignError, GainTableError, UnknownKeyError, VerificationError
@@ -67,3 +66,12 @@ def parallel_env(config: PlatoonConfig | None = None, **kwargs):
     from .parallel import PlatoonParallelEnv
 
     return PlatoonParallelEnv(config=config, **kwargs)
+
+
+def __getattr__(name: str):
+    """`best_schedule` and `ScheduleBound` load `coalenv.bounds` when first asked, not at import."""
+    if name in ("best_schedule", "ScheduleBound"):
+        from . import bounds
+
+        return getattr(bounds, name)
+    raise AttributeError(f"module 'coalenv' has no attribute {name!r}")
