@@ -35,9 +35,10 @@ The rules, for every row:
   over N) and non-finite entries of ``ξ`` are set to 0;
 - *truncated* when ``k ≥ horizon_steps`` and not diverged.
 
-Adapters add their own observation (a *readout*: a linear map of the next
-state that rides in the period's one matrix product) and their own action
-mapping; nothing else.
+Adapters add their own observation (a *readout*: an affine map of the next
+state, a linear part plus a constant per topology, that rides in the
+period's one matrix product) and their own action mapping; nothing else.
+The arithmetic for many rows at once is `coalenv.kernels`.
 """
 
 from __future__ import annotations
@@ -49,6 +50,21 @@ import numpy as np
 
 from .errors import ActionError, ConfigError
 from .gains import GainTable
+from .kernels import (
+    affine_readout,
+    affine_readout_map,
+    car_cost_matrices,
+    check_disturbance,
+    closed_form_period,
+    initial_rows,
+    period_matrices,
+    plant_steps,
+    rho_steps,
+    row_indices,
+    sort_by_topology,
+    topology_groups,
+    with_one,
+)
 from .model import observer_matrix
 from .simulation import EnvModel
 
@@ -109,15 +125,6 @@ class StepResult(NamedTuple):
 _new_tuple = tuple.__new__
 
 
-def _as_rows(rows: int | np.ndarray | None, k: int) -> np.ndarray:
-    if rows is None:
-        return np.arange(k)
-    idx = np.atleast_1d(np.asarray(rows))
-    if idx.ndim != 1 or idx.dtype.kind not in "iu" or (idx.size and (idx.min() < 0 or idx.max() >= k)):
-        raise ConfigError(f"rows: expected indices in [0, {k}) but found {rows!r}")
-    return idx.astype(np.int64)
-
-
 class PlatoonCore:
     """K platoons of one gain table, advanced one switching period at a time.
 
@@ -138,6 +145,10 @@ class PlatoonCore:
     readout :
         Optional linear map of the next state returned in
         ``StepResult.outputs``: shape ``(7N, E)`` or, per topology, ``(2^L, 7N, E)``.
+    readout_bias :
+        Optional constant added to the readout, per topology ``(2^L, E)`` or
+        shared ``(E,)``: the outputs are ``ξ @ readout[Λ] + readout_bias[Λ]``
+        with ``Λ`` the applied topology.
     """
 
     def __init__(
@@ -150,6 +161,7 @@ class PlatoonCore:
         diverge_penalty: float = 1e9,
         integrator: str = "auto",
         readout: np.ndarray | None = None,
+        readout_bias: np.ndarray | None = None,
     ) -> None:
         if isinstance(num_rows, bool) or not isinstance(num_rows, (int, np.integer)) or num_rows < 1:
             raise ConfigError(f"num_rows: expected an integer >= 1 but found {num_rows!r}")
@@ -170,34 +182,21 @@ class PlatoonCore:
         self.diverge_penalty = float(diverge_penalty)
         self.integrator = integrator
         self.n_xi = n = m.n_xi
-        self.n_topologies = len(m.valid)
+        self.n_topologies = M = len(m.valid)
         self.period_steps = cfg.period_steps
         self.pbold = observer_matrix(cfg)
-        self.xi = np.zeros((K, n))
+        # the rows' [ξ; 1]: the constant carries the readout's bias through the products
+        self._z = np.zeros((K, n + 1))
+        self._z[:, n] = 1.0
+        self.xi = self._z[:, :n]
         self.rho = np.zeros(K)
         self.k = np.zeros(K, dtype=np.int64)
-        self.topology = np.full(K, self.n_topologies - 1, dtype=np.int64)
+        self.topology = np.full(K, M - 1, dtype=np.int64)
+        self.readout, self.readout_bias, self._readout_z = affine_readout_map(readout, readout_bias, M, n)
+        out_w = 0 if readout is None else self.readout.shape[2]
+        self._out_w = out_w
 
-        if readout is not None:
-            readout = np.asarray(readout, dtype=float)
-            if readout.ndim == 2:
-                readout = np.broadcast_to(readout, (self.n_topologies, *readout.shape))
-            if readout.ndim != 3 or readout.shape[:2] != (self.n_topologies, n):
-                raise ConfigError(
-                    f"readout: expected shape ({n}, E) or ({self.n_topologies}, {n}, E) but found {readout.shape}"
-                )
-        self.readout = readout
-        # one readout for every topology (given 2-D): read() needs no grouping
-        self._readout_shared = None if readout is None or readout.strides[0] else readout[0]
-        # ξ0 @ fused[mask] = [G_x ξ0 | G_e ξ0 | ΦᵀΦ ξ0 | ξ_T | readout(ξ_T)]: the period's one product
-        phi_phi = np.einsum("mij,mkj->mik", m.phi_t, m.phi_t)
-        parts = [m.gram[:, 0], m.gram[:, 1], phi_phi, m.phi_t]
-        if readout is not None:
-            parts.append(m.phi_t @ readout)
-        self._fused = np.ascontiguousarray(np.concatenate(parts, axis=2))
-        # many rows: ξ0 @ [Φᵀ | G_x | G_e | readout(Φ)]; ‖ξ_T‖² from ξ_T itself
-        batch = [m.phi_t, m.gram[:, 0], m.gram[:, 1]] + ([m.phi_t @ readout] if readout is not None else [])
-        self._fused_batch = np.ascontiguousarray(np.concatenate(batch, axis=2))
+        self._fused, self._fused_batch = period_matrices(m, self._readout_z)
         # scalar copies for `advance_one`
         self._bound2 = self.diverge_bound**2
         self._comm = m.link_cost_period.tolist()
@@ -206,7 +205,6 @@ class PlatoonCore:
         self._closed_form_ok = integrator == "auto"
         # `advance_one`'s fast path: the fused matrix of every certified topology, by mask
         self._one = {int(mk): self._fused[mk] for mk in np.flatnonzero(m.valid)} if self._closed_form_ok else {}
-        self._has_readout = readout is not None
         self._all_valid = bool(m.valid.all())
         self._one_car_cache: dict[int, np.ndarray] | None = None
         self._q_car = 3 + cfg.n_cars
@@ -241,38 +239,30 @@ class PlatoonCore:
                 raise ConfigError(f"rows: expected indices in [0, {self.num_rows}) but found {rows!r}")
             x = np.asarray(x0, dtype=float)
             xh = np.asarray(xhat0, dtype=float)
-            if x.shape != (nx,) or xh.shape != (nx,) or not (np.isfinite(x).all() and np.isfinite(xh).all()):
+            if x.shape != (nx,) or xh.shape != (nx,):
+                raise ConfigError(f"x0, xhat0: expected finite values of shape ({nx},) but found {x.shape}, {xh.shape}")
+            sx = x.dot(x)
+            if not sx + xh.dot(xh) < math.inf and not (np.isfinite(x).all() and np.isfinite(xh).all()):
                 raise ConfigError(f"x0, xhat0: expected finite values of shape ({nx},) but found {x.shape}, {xh.shape}")
             e = xh - x
-            xi = np.concatenate([x, np.zeros(nu), e])
-            norm2 = float(xi @ xi)
+            norm2 = sx + e.dot(e)
             if not norm2 <= self._bound2:
                 raise ConfigError(
                     f"reset: the initial ‖[x; u; e]‖ = {math.sqrt(norm2):.4g} exceeds "
                     f"diverge_bound = {self.diverge_bound:g}"
                 )
-            self.xi[rows] = xi
-            self.rho[rows] = float(e @ self.pbold @ e)
+            z = self._z[rows]
+            z[:nx] = x
+            z[nx : nx + nu] = 0.0
+            z[nx + nu : -1] = e
+            self.rho[rows] = e.dot(self.pbold).dot(e)
             self.topology[rows] = self.n_topologies - 1
             self.k[rows] = 0
             return
-        idx = _as_rows(rows, self.num_rows)
+        idx = row_indices(rows, self.num_rows)
         r = idx.size
 
-        def block(name: str, v, width: int) -> np.ndarray:
-            a = np.asarray(v, dtype=float)
-            if a.shape == (width,):
-                a = np.broadcast_to(a, (r, width))
-            if a.shape != (r, width) or not np.all(np.isfinite(a)):
-                raise ConfigError(
-                    f"{name}: expected finite values of shape ({width},) or ({r}, {width}) but found {a.shape}"
-                )
-            return a
-
-        x = block("x0", x0, nx)
-        e = block("xhat0", xhat0, nx) - x
-        u = np.zeros((r, nu)) if u0 is None else block("u0", u0, nu)
-        xi = np.concatenate([x, u, e], axis=1)
+        xi, e = initial_rows(x0, xhat0, u0, r, nx, nu)
         norm2 = np.einsum("ki,ki->k", xi, xi)
         bad = ~(norm2 <= self._bound2)
         if np.any(bad):
@@ -321,11 +311,10 @@ class PlatoonCore:
         if self.readout is None:
             raise ConfigError("read: this core was built without a readout")
         if isinstance(rows, (int, np.integer)):
-            return self.xi[rows] @ self.readout[self.topology[rows]]
-        idx = _as_rows(rows, self.num_rows)
-        if self._readout_shared is not None:
-            return self.xi[idx] @ self._readout_shared
-        return self._readout_of(self.xi[idx], self._groups(*self._sort(self.topology[idx])), idx.size)
+            return self._z[rows].dot(self._readout_z[self.topology[rows]])
+        idx = row_indices(rows, self.num_rows)
+        groups = topology_groups(*sort_by_topology(self.topology[idx], self.n_topologies))
+        return affine_readout(self._z[idx], groups, self._readout_z)
 
     # ------------------------------------------------------------- advance
     def check_masks(self, masks: np.ndarray) -> None:
@@ -359,7 +348,7 @@ class PlatoonCore:
         they are not the applied ones (links that were asked for but failed
         still cost: ``comm = c |charged| steps``)."""
         every = rows is None
-        idx = _as_rows(rows, self.num_rows)
+        idx = row_indices(rows, self.num_rows)
         r = idx.size
         masks = np.asarray(masks, dtype=np.int64)
         if masks.shape != (r,):
@@ -369,34 +358,51 @@ class PlatoonCore:
         steps = T if steps is None else int(steps)
         if not 1 <= steps <= T:
             raise ConfigError(f"steps: expected an integer in [1, {T}] but found {steps!r}")
-        xi0 = self.xi if every else self.xi[idx]
         m = self.model
-        out_w = 0 if self.readout is None else self.readout.shape[2]
-        order, spans = self._sort(masks)
-        traj = rho_steps = car = None
+        order, spans = sort_by_topology(masks, self.n_topologies)
+        traj = rho_rec = car = None
+        rho0 = self.rho if every else self.rho[idx]
         if disturbance is None and steps == T and self._closed_form_ok and not record:
-            xi, jx, je, norm2, outputs = self._closed_form(xi0, order, spans, out_w)
+            z0 = self._z if every else self._z[idx]
+            xi, jx, je, norm2, outputs = closed_form_period(z0, order, spans, self._fused_batch, self._out_w)
             if car_costs:
+                xi0 = z0[:, : self.n_xi]
                 car = np.empty((r, self.config.n_cars))
-                for mask, sel in self._groups(order, spans):
+                for mask, sel in topology_groups(order, spans):
                     s_ = slice(None) if sel is None else sel
                     car[s_] = np.einsum("ki,cij,kj->kc", xi0[s_], m.gram_car[mask], xi0[s_])
-            rho = m.rho_a[masks] * (self.rho if every else self.rho[idx]) + m.rho_b[masks]
+            rho = m.rho_a[masks] * rho0 + m.rho_b[masks]
         else:
-            groups = self._groups(order, spans)
-            xi, acc, traj = self._run_steps(xi0, groups, disturbance, steps, record, r)
+            groups = topology_groups(order, spans)
+            if disturbance is not None:
+                check_disturbance(disturbance, r, steps, self.config.n_x, self.config.n_y)
+            xi, acc, traj = plant_steps(
+                self.xi if every else self.xi[idx],
+                groups,
+                disturbance,
+                steps,
+                record,
+                self._amat_t,
+                self._gain_l_t,
+                m.stage_weights,
+                m.b0,
+                self.config.n_x,
+            )
             norm2 = np.einsum("ki,ki->k", xi, xi)
             jx = acc[:, : self._nxu].sum(axis=1)
             je = acc[:, self._nxu :].sum(axis=1)
             if car_costs:
                 car = acc @ self._owner_onehot
-            outputs = self._readout_of(xi, groups, r) if out_w else None
-            rho, rho_steps = self._rho_over(self.rho[idx], masks, steps, record)
+            outputs = affine_readout(with_one(xi), groups, self._readout_z) if self._out_w else None
+            if steps == T and not record:
+                rho = m.rho_a[masks] * rho0 + m.rho_b[masks]
+            else:
+                rho, rho_rec = rho_steps(rho0, m.beta[masks], m.sigma[masks], steps, record)
         paid = masks if charged is None else np.broadcast_to(np.asarray(charged, dtype=np.int64), (r,))
         comm = m.link_cost_period[paid] if steps == T else m.link_cost_period[paid] * (steps / T)
         k = (self.k if every else self.k[idx]) + steps
         return self._settle(
-            slice(None) if every else idx, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_steps
+            slice(None) if every else idx, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_rec
         )
 
     def advance_one(
@@ -415,19 +421,18 @@ class PlatoonCore:
         """
         fused = None if disturbance is not None else (self._one_car() if car_costs else self._one).get(mask)
         if fused is not None:
-            xi0 = self.xi[row]
-            y = xi0 @ fused
-            n = self.n_xi
+            z0 = self._z[row]
+            y = z0.dot(fused)  # the method: less dispatch than `@` for one vector
+            w = self.n_xi + 1
             q = self._q_car if car_costs else 3
-            vals = np.dot(y[: q * n].reshape(q, n), xi0)
+            vals = y[: q * w].reshape(q, w).dot(z0)
             jx, je, norm2 = vals[:3].tolist() if car_costs else vals.tolist()
             comm = self._comm[mask if charged is None else charged]
             total = jx + je + comm
             if norm2 <= self._bound2 and total < math.inf:  # not diverged: nothing to settle
                 k = self.k.item(row) + self.period_steps
-                xi = y[q * n : (q + 1) * n]
                 rho = self._rho_a[mask] * self.rho.item(row) + self._rho_b[mask]
-                self.xi[row] = xi
+                self._z[row] = y[q * w : (q + 1) * w]
                 self.rho[row] = rho
                 self.k[row] = k
                 self.topology[row] = mask
@@ -437,7 +442,7 @@ class PlatoonCore:
                     (
                         row,
                         mask,
-                        xi,
+                        y[q * w : (q + 1) * w - 1],
                         jx,
                         je,
                         comm,
@@ -446,7 +451,7 @@ class PlatoonCore:
                         k >= self.horizon_steps,
                         rho,
                         k,
-                        y[(q + 1) * n :] if self._has_readout else None,
+                        y[(q + 1) * w :] if self._out_w else None,
                         vals[3:] if car_costs else None,
                         None,
                         None,
@@ -463,139 +468,13 @@ class PlatoonCore:
 
     # ------------------------------------------------------------ internals
     def _one_car(self) -> dict[int, np.ndarray]:
-        """`advance_one`'s fused matrices with every car's own-cost Gramian after ΦᵀΦ (built when first asked)."""
+        """`advance_one`'s fused matrices with every car's own-cost Gramian (built when first asked)."""
         if self._one_car_cache is None:
-            n = self.n_xi
-            f = self._fused
-            gc = [self.model.gram_car[:, c] for c in range(self.config.n_cars)]
-            fc = np.ascontiguousarray(np.concatenate([f[:, :, : 3 * n], *gc, f[:, :, 3 * n :]], axis=2))
+            fc = car_cost_matrices(self._fused, self.model.gram_car)
             self._one_car_cache = {mk: fc[mk] for mk in self._one}
         return self._one_car_cache
 
-    def _sort(self, masks: np.ndarray) -> tuple[np.ndarray | None, list[tuple[int, int, int]]]:
-        """Rows sorted by topology: ``(order, [(mask, start, stop), ...])`` over the sorted rows;
-        ``order`` is None when every row has the same topology."""
-        r = masks.size
-        if r == 0:
-            return None, []
-        first = int(masks[0])
-        if (masks == first).all():
-            return None, [(first, 0, r)]
-        # a stable sort of small integers is a radix sort: int16 keys when the masks fit
-        key = masks.astype(np.int16) if self.n_topologies <= 1 << 15 else masks
-        order = np.argsort(key, kind="stable")
-        counts = np.bincount(masks, minlength=self.n_topologies).tolist()
-        spans = []
-        a = 0
-        for mask, c in enumerate(counts):
-            if c:
-                spans.append((mask, a, a + c))
-                a += c
-        return order, spans
-
-    @staticmethod
-    def _groups(order: np.ndarray | None, spans) -> list[tuple[int, np.ndarray | None]]:
-        """``(mask, row positions)`` per topology present; positions None when there is one."""
-        if order is None:
-            return [(mask, None) for mask, _, _ in spans]
-        return [(mask, order[a:b]) for mask, a, b in spans]
-
-    def _closed_form(self, xi0: np.ndarray, order: np.ndarray | None, spans, out_w: int):
-        """A full undisturbed period of many rows: ``ξ0 @ [Φᵀ | G_x | G_e | readout(Φ)]``, one
-        product per topology over the rows sorted by topology, then the quadratic forms on the
-        sorted rows and one scatter back of what the caller needs."""
-        fb = self._fused_batch
-        n = self.n_xi
-        r = xi0.shape[0]
-        if order is None:
-            xs = xi0
-            y = xi0 @ fb[spans[0][0]]
-        else:
-            xs = np.take(xi0, order, axis=0)
-            y = np.empty((r, fb.shape[2]))
-            for mask, a, b in spans:
-                np.matmul(xs[a:b], fb[mask], out=y[a:b])
-        jx = np.einsum("ki,ki->k", y[:, n : 2 * n], xs)
-        je = np.einsum("ki,ki->k", y[:, 2 * n : 3 * n], xs)
-        norm2 = np.einsum("ki,ki->k", y[:, :n], y[:, :n])
-        if order is None:
-            return y[:, :n], jx, je, norm2, (y[:, 3 * n :] if out_w else None)
-        xi = np.empty((r, n))
-        xi[order] = y[:, :n]
-        outputs = None
-        if out_w:
-            outputs = np.empty((r, out_w))
-            outputs[order] = y[:, 3 * n :]
-        q = np.empty((3, r))
-        q[:, order] = (jx, je, norm2)
-        return xi, q[0], q[1], q[2], outputs
-
-    def _run_steps(self, xi, groups, dist: Disturbance | None, steps: int, record: bool, r: int):
-        """Plant step by plant step: ``ξ(k+1) = 𝔸_Λ ξ(k)`` plus the disturbance's effect.
-
-        The leader acceleration and process noise move ``x`` and, unseen by
-        the observer, ``e`` the other way; measurement noise enters ``x̂``
-        (so ``e``) through ``L_Λ``. Returns the final ``ξ``, the stage cost
-        summed per variable of ``ξ`` ``(R, 7N)`` and, with ``record``, the
-        trajectory of the stages.
-        """
-        cfg = self.config
-        nx, nxu = cfg.n_x, self._nxu
-        w_stage = self.model.stage_weights
-        b0 = self.model.b0
-        acc = np.zeros_like(xi)
-        traj = np.empty((r, steps, self.n_xi)) if record else None
-        if dist is not None:
-            for name, arr, width in (
-                ("leader", dist.leader, None),
-                ("process", dist.process, cfg.n_x),
-                ("measurement", dist.measurement, cfg.n_y),
-            ):
-                if arr is None:
-                    continue
-                want = (r, steps) if width is None else (r, steps, width)
-                if np.shape(arr) != want:
-                    raise ConfigError(f"disturbance.{name}: expected shape {want} but found {np.shape(arr)}")
-        xi = xi.copy()
-        for j in range(steps):
-            if record:
-                traj[:, j] = xi
-            acc += w_stage * xi * xi
-            nxt = np.empty_like(xi)
-            for mask, sel in groups:
-                s = slice(None) if sel is None else sel
-                nxt[s] = xi[s] @ self._amat_t[mask]
-                if dist is not None and dist.measurement is not None:
-                    nxt[s, nxu:] += dist.measurement[s, j] @ self._gain_l_t[mask]
-            if dist is not None:
-                d = dist.leader[:, j, None] * b0[None, :]
-                if dist.process is not None:
-                    d = d + dist.process[:, j]
-                nxt[:, :nx] += d
-                nxt[:, nxu:] -= d
-            xi = nxt
-        return xi, acc, traj
-
-    def _readout_of(self, xi: np.ndarray, groups, r: int) -> np.ndarray:
-        out = np.empty((r, self.readout.shape[2]))
-        for mask, sel in groups:
-            s = slice(None) if sel is None else sel
-            out[s] = xi[s] @ self.readout[mask]
-        return out
-
-    def _rho_over(self, rho: np.ndarray, masks: np.ndarray, steps: int, record: bool):
-        m = self.model
-        if steps == self.period_steps and not record:
-            return m.rho_a[masks] * rho + m.rho_b[masks], None
-        beta, sigma = m.beta[masks], m.sigma[masks]
-        rec = np.empty((rho.size, steps)) if record else None
-        for j in range(steps):
-            if record:
-                rec[:, j] = rho
-            rho = beta * rho + sigma
-        return rho, rec
-
-    def _settle(self, where, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_steps) -> StepResult:
+    def _settle(self, where, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_rec) -> StepResult:
         """The divergence and truncation rules; writes the rows' new state (``where``: their index or slice)."""
         total = jx + je + comm
         # NaN fails every comparison, so a non-finite row always takes the per-row test
@@ -615,15 +494,13 @@ class PlatoonCore:
             if outputs is not None:
                 outputs = outputs.copy()
                 for j in np.flatnonzero(diverged):
-                    outputs[j] = xi[j] @ self.readout[masks[j]]
+                    outputs[j] = np.append(xi[j], 1.0) @ self._readout_z[masks[j]]
         truncated = (k >= self.horizon_steps) & ~diverged
         self.xi[where] = xi
         self.rho[where] = rho
         self.k[where] = k
         self.topology[where] = masks
-        return StepResult(
-            idx, masks, xi, jx, je, comm, total, diverged, truncated, rho, k, outputs, car, traj, rho_steps
-        )
+        return StepResult(idx, masks, xi, jx, je, comm, total, diverged, truncated, rho, k, outputs, car, traj, rho_rec)
 
 
 __all__ = ["Disturbance", "PlatoonCore", "StepResult"]

@@ -36,14 +36,15 @@ from .episode import (  # noqa: F401  (re-exported: the env's options and episod
 from .errors import ActionError, ConfigError, ConfigTypeError, NeedsResetError
 from .gains import GainTable, check_table_matches, design_gains
 from .observation import RHO_SCALE, U_SCALE, X_SCALE, ObservationLayout
+from .simulation import EnvModel
 from .validate import seed as check_seed
 
 
 def observation_readout(layout: ObservationLayout) -> np.ndarray:
     """The linear part of the observation as a map of ``ξ = [x; u; e]``, shape ``(7N, size)``.
 
-    It covers ``x̂ = x + e``, ``u`` and (privileged) ``x``; ``ρ``, time and the link
-    bits are filled in by the env.
+    It covers ``x̂ = x + e``, ``u`` and (privileged) ``x``; the link bits are its
+    constant part (`observation_bias`), and ``ρ``, ``log ρ`` and time are filled in by the env.
     """
     n = layout.n_cars
     nx, nu = 3 * n, n
@@ -57,6 +58,13 @@ def observation_readout(layout: ObservationLayout) -> np.ndarray:
     for j in range(nu):
         m_obs[nx + j, sl["u"].start + j] = U_SCALE
     return m_obs
+
+
+def observation_bias(layout: ObservationLayout, bits: np.ndarray) -> np.ndarray:
+    """The constant part of the observation per topology ``(2^L, size)``: the link bits."""
+    bias = np.zeros((bits.shape[0], layout.size))
+    bias[:, layout.slices["topology"]] = bits
+    return bias
 
 
 #: Integer types that take the fast path of `PlatoonEnv.topology_of` (what SB3, Tianshou and TorchRL pass).
@@ -210,15 +218,19 @@ class PlatoonEnv(gym.Env):
             self.action_space = spaces.Discrete(self.n_topologies)
         else:
             self.action_space = spaces.MultiBinary(cfg.n_links)
-        self.core = make_core(table, opts, 1, readout=observation_readout(lay))
+        bias = observation_bias(lay, EnvModel.for_table(table).bits)
+        self.core = make_core(table, opts, 1, readout=observation_readout(lay), readout_bias=bias)
         self.model = self.core.model
         last_k = self.n_decisions * cfg.period_steps
         self.observation_space = observation_box(lay, self.core.pbold, opts, last_k / self.horizon_steps)
         self._weights = 1 << np.arange(cfg.n_links)
         self._discrete = self.action_format == "discrete"
         self._i_rho = lay.slices["rho"].start
-        self._bit_lists = [row.tolist() for row in self.model.bits]
+        self._i_log = lay.slices["log_rho"].start
+        self._i_time = lay.slices["time"].start
         self._valid = self.model.valid.tolist()
+        # every action of the discrete format that is a certified topology, by value (numpy integers hash alike)
+        self._certified_action = {a: a for a in range(self.n_topologies) if self._valid[a]} if self._discrete else {}
         self._labels = list(self.model.labels)  # one row per topology: indexing a list is cheaper
         self._links, self._within = link_channel(opts, self.model.valid, cfg.n_links)
         self._draws = opts.disturbed or self._links is not None
@@ -251,19 +263,16 @@ class PlatoonEnv(gym.Env):
             )
         return int(self.core.topology[0]), mask
 
-    def _finish_obs(self, obs: np.ndarray, rho: float, k: int, mask: int) -> np.ndarray:
-        # ρ, log ρ, time and the link bits are the contiguous tail of the layout
-        obs[self._i_rho :] = [
-            rho * RHO_SCALE,
-            math.log(rho + 1e-12) / 16.0,
-            k / self.horizon_steps,
-            *self._bit_lists[mask],
-        ]
+    def _finish_obs(self, obs: np.ndarray, rho: float, k: int) -> np.ndarray:
+        # the readout gave x̂, u (x) and the link bits; ρ, log ρ and time are not linear in the state
+        obs[self._i_rho] = rho * RHO_SCALE
+        obs[self._i_log] = math.log(rho + 1e-12) / 16.0
+        obs[self._i_time] = k / self.horizon_steps
         return obs
 
     def _obs(self) -> np.ndarray:
         c = self.core
-        return self._finish_obs(c.read(0), float(c.rho[0]), int(c.k[0]), int(c.topology[0]))
+        return self._finish_obs(c.read(0), float(c.rho[0]), int(c.k[0]))
 
     @property
     def state(self) -> dict[str, Any]:
@@ -292,8 +301,12 @@ class PlatoonEnv(gym.Env):
     def step(self, action: Any):
         if self._done:
             raise NeedsResetError("step() called after the episode ended; call reset() first")
-        mask = self.topology_of(action)
-        mask, requested = (mask, None) if self._valid[mask] else self._applied(mask)
+        # the common case first: a certified topology as a (numpy) integer of the discrete format
+        mask = self._certified_action.get(action) if type(action) in _INT_TYPES else None
+        requested = None
+        if mask is None:
+            mask = self.topology_of(action)
+            mask, requested = (mask, None) if self._valid[mask] else self._applied(mask)
         c = self.core
         cert = None
         if self._info_certificate:
@@ -309,7 +322,7 @@ class PlatoonEnv(gym.Env):
             if applied != mask:  # links were down: the requested ones are charged
                 charged, failed, mask = mask, mask & ~applied, applied
         res = c.advance_one(mask, dist, charged=charged)
-        obs = self._finish_obs(res.outputs, res.rho, res.k, mask)
+        obs = self._finish_obs(res.outputs, res.rho, res.k)
         self._done = res.diverged or res.truncated
         self.topology_history.append(mask)
         info = step_info(

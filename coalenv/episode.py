@@ -9,6 +9,7 @@ map these onto their own APIs; the simulation itself is `coalenv.core`.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -149,11 +150,18 @@ def draw_initial_uniforms(rng: np.random.Generator, config: PlatoonConfig) -> np
     return rng.random(4 * config.n_cars)
 
 
+@functools.lru_cache(maxsize=64)
+def _half_widths(n_cars: int, init_scale: float) -> np.ndarray:
+    """The half widths of the initial box of every variable of ``x`` (read-only)."""
+    hw = np.tile(INIT_HALF_WIDTHS, n_cars) * init_scale
+    hw.flags.writeable = False
+    return hw
+
+
 def initial_from_uniforms(u: np.ndarray, config: PlatoonConfig, opts: EnvOptions) -> tuple[np.ndarray, np.ndarray]:
     """``(x0, xhat0)`` from uniforms ``(..., 4N)``: x0 uniform in the box, ±accel_error on every a_i."""
     n = config.n_cars
-    hw = np.tile(INIT_HALF_WIDTHS, n) * opts.init_scale
-    x0 = (2.0 * u[..., : 3 * n] - 1.0) * hw
+    x0 = (2.0 * u[..., : 3 * n] - 1.0) * _half_widths(n, opts.init_scale)
     xhat0 = x0.copy()
     xhat0[..., 2::3] += opts.accel_error * np.where(u[..., 3 * n :] < 0.5, -1.0, 1.0)
     return x0, xhat0
@@ -263,7 +271,13 @@ def horizon_steps_of(config: PlatoonConfig, opts: EnvOptions) -> int:
     return int(math.ceil(round(steps, 9)))
 
 
-def make_core(table: GainTable, opts: EnvOptions, num_rows: int = 1, readout: np.ndarray | None = None) -> PlatoonCore:
+def make_core(
+    table: GainTable,
+    opts: EnvOptions,
+    num_rows: int = 1,
+    readout: np.ndarray | None = None,
+    readout_bias: np.ndarray | None = None,
+) -> PlatoonCore:
     """The simulation core of an env with these options."""
     return PlatoonCore(
         table,
@@ -273,6 +287,7 @@ def make_core(table: GainTable, opts: EnvOptions, num_rows: int = 1, readout: np
         diverge_penalty=opts.diverge_penalty,
         integrator=opts.integrator,
         readout=readout,
+        readout_bias=readout_bias,
     )
 
 

@@ -130,7 +130,8 @@ class PlatoonParallelEnv(ParallelEnv):
         self._slot_list = [(1 << k, sa, sb) for k, (sa, sb) in enumerate(self._slots)]
         self.model = g.model
         self._build_observation_maps()
-        self.core = make_core(self.gain_table, self.options, 1, readout=self._maps)
+        const = self._const.reshape(self.n_topologies, -1)
+        self.core = make_core(self.gain_table, self.options, 1, readout=self._maps, readout_bias=const)
         self._own_link_count = np.array(
             [[sum(mask >> k & 1 for k in own) for own in self._own_links] for mask in range(self.n_topologies)],
             dtype=float,
@@ -218,10 +219,10 @@ class PlatoonParallelEnv(ParallelEnv):
         self._obs_low, self._obs_high = low, high
 
     # ------------------------------------------------------------- helpers
-    def _observations(self, linear: np.ndarray, mask: int, rho: float, k: int) -> dict[str, np.ndarray]:
-        """Every car's observation from the readout ``ξ @ maps[mask]`` of the state with ``ρ`` and step ``k``."""
+    def _observations(self, linear: np.ndarray, rho: float, k: int) -> dict[str, np.ndarray]:
+        """Every car's observation from the readout ``ξ @ maps[mask] + const[mask]`` of the state with ``ρ``
+        and step ``k``."""
         o = linear.reshape(self._n_cars, self.obs_size)
-        o += self._const[mask]
         o[:, self._scalars] = (rho * RHO_SCALE, math.log(rho + 1e-12) / 16.0, k / self.horizon_steps)
         return dict(zip(self.possible_agents, o))
 
@@ -288,7 +289,7 @@ class PlatoonParallelEnv(ParallelEnv):
         top, rho = int(c.topology[0]), float(c.rho[0])
         cert = (self._certificate_bounds(), True) if self.options.info_certificate else None
         zeros = [0.0] * self.config.n_cars
-        return self._observations(c.read(0), top, rho, int(c.k[0])), self._infos(
+        return self._observations(c.read(0), rho, int(c.k[0])), self._infos(
             step_info(self._labels, top, rho, certificate=cert), zeros
         )
 
@@ -329,7 +330,7 @@ class PlatoonParallelEnv(ParallelEnv):
                 self.np_random, self.config, self.options, c.k.item(0), mask, self._links, self._within
             )
         res = c.advance_one(mask, dist, car_costs=True, charged=None if charged == mask else charged)
-        obs = self._observations(res.outputs, mask, res.rho, res.k)
+        obs = self._observations(res.outputs, res.rho, res.k)
         self.topology_history.append(mask)
         agents = self.agents
         # the divergence penalty is shared equally and charges no link cost

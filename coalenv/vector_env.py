@@ -30,7 +30,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .config import PlatoonConfig
-from .env import PlatoonEnv, observation_readout
+from .env import PlatoonEnv, observation_bias, observation_readout
 from .episode import (
     RESET_KEYS,
     EnvOptions,
@@ -122,7 +122,8 @@ class PlatoonVectorEnv(VectorEnv):
         self.render_mode = None
         self._readout = observation_readout(self.observation_layout)
         # the observation's linear part rides in the core's one product per topology
-        self.core = make_core(self.gain_table, self.options, K, readout=self._readout)
+        bias = observation_bias(self.observation_layout, single.model.bits)
+        self.core = make_core(self.gain_table, self.options, K, readout=self._readout, readout_bias=bias)
         self.model = self.core.model
         self._rngs: list[np.random.Generator] = [seeding.np_random()[0] for _ in range(K)]
         self._autoreset = np.zeros(K, dtype=bool)
@@ -161,12 +162,11 @@ class PlatoonVectorEnv(VectorEnv):
         c = self.core
         sel = slice(None) if rows is None else rows
         sl = self._sl
-        obs = c.read(rows) if linear is None else linear  # x̂, u (and x)
+        obs = c.read(rows) if linear is None else linear  # x̂, u (and x) and the link bits
         rho = c.rho[sel]
         obs[:, sl["rho"].start] = rho * RHO_SCALE
         obs[:, sl["log_rho"].start] = np.log(rho + 1e-12) / 16.0
         obs[:, sl["time"].start] = c.k[sel] / self.horizon_steps
-        obs[:, sl["topology"]] = self.model.bits[c.topology[sel]]
         return obs
 
     def _masks(self, actions: Any) -> np.ndarray:
