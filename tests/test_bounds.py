@@ -309,3 +309,21 @@ def test_horizon_rounds_up_to_full_periods(paper_table):
     assert len(a.schedule) == len(b.schedule) == 3 and a.cost == b.cost
     assert horizon_steps_of(paper_table.config, EnvOptions()) == 2000
     assert coalenv.best_schedule is best_schedule
+
+
+def test_import_coalenv_leaves_the_bounds_unloaded_until_asked():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import sys, coalenv\n"
+        "assert not any(m.startswith('coalenv.bounds') for m in sys.modules), 'loaded at import'\n"
+        "from coalenv.bounds import best_schedule, ScheduleBound\n"
+        "assert coalenv.best_schedule is best_schedule and coalenv.ScheduleBound is ScheduleBound\n"
+        "print('ok')\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"
