@@ -112,7 +112,7 @@ class HindsightRunner:
         base = self.env.unwrapped
         opts = {"initial_state": x0, "initial_estimate": xhat0}
         b = hindsight_bound(base.gain_table, base.options, seed, opts, certificate=self.certificate)
-        tops = list(b.schedule)
+        tops = list(b.topologies)  # applied, as the policies' rows count them (links can fail)
         # every link is on at reset
         switches = sum(a != b for a, b in zip([base.n_topologies - 1, *tops[:-1]], tops))
         return {

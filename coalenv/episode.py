@@ -376,7 +376,7 @@ def certificate_bounds(rule, n_topologies: int, xhat: np.ndarray, u: np.ndarray,
 
 
 class EpisodeRealization(NamedTuple):
-    """What the single env draws for one seeded episode: its initial condition and its disturbance."""
+    """What the single env draws for one seeded episode: its initial condition, its disturbance and its links."""
 
     x0: np.ndarray
     """True initial state, ``(3N,)``."""
@@ -385,19 +385,25 @@ class EpisodeRealization(NamedTuple):
     disturbance: Disturbance | None
     """The whole horizon's leader input ``(S,)``, process noise ``(S, 3N)`` and measurement noise
     ``(S, 2N)`` (None when off), ``S`` = periods x ``T``; None for an undisturbed episode."""
+    links_up: tuple[int, ...] | None = None
+    """Bitmask of the links that are up in every period (`coalenv.links.LinkChannel.draw`); the
+    topology applied in period ``j`` for a request ``m`` is ``certified_within(valid)[m & links_up[j]]``.
+    None for reliable links (``link_loss = 0``: every link is up and nothing is drawn)."""
 
 
 def episode_realization(
     config: PlatoonConfig, options: EnvOptions | dict | None, seed: int, reset_options: dict | None = None
 ) -> EpisodeRealization:
-    """The initial condition and disturbance that ``env.reset(seed=seed, options=reset_options)`` draws.
+    """The initial condition, disturbance and link failures that ``env.reset(seed=seed, options=reset_options)``
+    and the env's steps draw.
 
     Reproduces the draws of ``gym.make("coalenv/Platoon-v0", config=config, options=options)``
     (and of ``coalenv/PlatoonShielded-v0``, which wraps it): the env's generator is seeded by
-    ``seed``, the initial state is drawn from it unless ``reset_options`` set it, then every
-    period draws its disturbance (`draw_disturbance`) in order. The draws do not depend on the
-    actions, so one realization serves every schedule; the periods are those up to the horizon
-    (an episode that diverges stops using them early).
+    ``seed``, the initial state is drawn from it unless ``reset_options`` set it, a bursty link
+    channel draws its links' states (`coalenv.links.LinkChannel.reset`), then every period draws
+    its disturbance and then which links are up (`draw_period`, the env's own function), in order.
+    The draws do not depend on the actions, so one realization serves every schedule; the periods
+    are those up to the horizon (an episode that diverges stops using them early).
     """
     from gymnasium.utils import seeding
 
@@ -407,12 +413,25 @@ def episode_realization(
     rng, _ = seeding.np_random(int(seed))
     given = check_reset_options(reset_options, config)
     x0, xhat0 = given if given is not None else sample_initial_state(rng, config, opts)
-    if not opts.disturbed:
-        return EpisodeRealization(np.array(x0, dtype=float), np.array(xhat0, dtype=float), None)
+    x0, xhat0 = np.array(x0, dtype=float), np.array(xhat0, dtype=float)
+    links = LinkChannel(opts.link_loss, opts.link_burst, config.n_links) if opts.link_loss > 0 else None
+    if not opts.disturbed and links is None:
+        return EpisodeRealization(x0, xhat0, None, None)
+    if links is not None:
+        links.reset(rng)
     T = config.period_steps
     periods = int(math.ceil(horizon_steps_of(config, opts) / T))
-    draws = [draw_disturbance(rng, config, opts, j * T) for j in range(periods)]
-    a0 = np.concatenate([d[0] for d in draws])
-    w = np.concatenate([d[1] for d in draws]) if opts.process_noise > 0 else None
-    v = np.concatenate([d[2] for d in draws]) if opts.measurement_noise > 0 else None
-    return EpisodeRealization(np.array(x0, dtype=float), np.array(xhat0, dtype=float), Disturbance(a0, w, v))
+    every = (1 << config.n_links) - 1
+    identity = list(range(every + 1))  # the mask applied is then the links up
+    draws, up = [], []
+    for j in range(periods):
+        dist, applied = draw_period(rng, config, opts, j * T, every, links, identity)
+        draws.append(dist)
+        up.append(applied)
+    links_up = tuple(up) if links is not None else None
+    if not opts.disturbed:
+        return EpisodeRealization(x0, xhat0, None, links_up)
+    a0 = np.concatenate([d.leader[0] for d in draws])
+    w = np.concatenate([d.process[0] for d in draws]) if opts.process_noise > 0 else None
+    v = np.concatenate([d.measurement[0] for d in draws]) if opts.measurement_noise > 0 else None
+    return EpisodeRealization(x0, xhat0, Disturbance(a0, w, v), links_up)

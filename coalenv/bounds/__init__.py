@@ -98,6 +98,7 @@ def best_schedule(
     rel_gap: float = 0.0,
     max_frontier: int = 50_000,
     beam_width: int | None = None,
+    links_up=None,
 ) -> ScheduleBound:
     """The cheapest switching schedule of one known episode, with a certified lower bound.
 
@@ -115,7 +116,7 @@ def best_schedule(
         ``(S,)``, ``process`` ``(S, 3N)`` and ``measurement`` ``(S, 2N)`` (None when off) for
         ``S`` = periods x ``T`` plant steps (a leading axis of 1 is accepted); None = undisturbed.
         An env episode's realization is `coalenv.episode.episode_realization` ``(config, options,
-        seed, reset_options)``: it returns ``(x0, xhat0, disturbance)`` exactly as
+        seed, reset_options)``: it returns ``x0, xhat0, disturbance, links_up`` exactly as
         ``env.reset(seed=seed, options=reset_options)`` and the env's steps draw them
         (`hindsight_bound` does both).
     certificate :
@@ -137,6 +138,13 @@ def best_schedule(
         certificate, where every node costs one evaluation of ``r``); the search then widens
         4x at a time up to ``max_frontier``, each pass seeded by the last one's best
         schedule, and stops at the first that closes. 0: the exact search at once.
+    links_up :
+        The links that are up in every period: ``periods`` link bitmasks (the realization's
+        ``links_up``), or None for reliable links. As in the env with ``link_loss > 0``, a
+        request ``m`` in period ``j`` applies the certified topology within ``m & links_up[j]``
+        (`coalenv.links.certified_within`) and is charged the link cost of ``m``; a certificate
+        compares ``r`` of the request with ``r`` of the topology applied before it, as the
+        shield does. ``.schedule`` is what to request, ``.topologies`` what the env applies.
 
     Returns
     -------
@@ -147,7 +155,7 @@ def best_schedule(
         policy on this episode (behind the shield for a certificate).
     """
     t_start = time.perf_counter()
-    cfg, x, xh, periods, dist = check_inputs(table, x0, xhat0, horizon_steps, disturbance)
+    cfg, x, xh, periods, dist, up = check_inputs(table, x0, xhat0, horizon_steps, disturbance, links_up)
     opts = make_options(options, {})
     budget = certificate_budget(certificate)
     if isinstance(rel_gap, bool) or not isinstance(rel_gap, (int, float)) or not 0 <= rel_gap < 1:
@@ -159,7 +167,7 @@ def best_schedule(
     ):
         raise ConfigError(f"beam_width: expected an integer >= 0 or None but found {beam_width!r}")
     model = model_of(table)
-    ep = Episode(model, periods, dist)
+    ep = Episode(model, periods, dist, up)
     rule = model.rule(opts.worst_case)
     probe = PlatoonCore(table, 1, horizon_steps=periods * cfg.period_steps)
     probe.reset(0, x, xh)  # the env's start: ξ = [x; 0; x̂ - x], ρ(0) = e(0)ᵀ𝐏e(0)
@@ -202,23 +210,27 @@ def best_schedule(
 
     best, path, lower, exact, nodes, source = search(-1.0)
     schedule = tuple(int(model.masks[a]) for a in path)
-    rep = replay_schedule(table, x, xh, schedule, dist, certificate=certificate, options=opts, with_r=False)
+
+    def replay(sched, **kw) -> Replay:
+        return replay_schedule(table, x, xh, sched, dist, options=opts, links_up=up, **kw)
+
+    rep = replay(schedule, certificate=certificate, with_r=False)
     if budget is not None and not rep.keeps_certificate:
         # a near tie of r decided the other way in the env's arithmetic: search again, strictly
         _, p2, _, _, n2, source = search(+1.0)
         nodes += n2
         schedule = tuple(int(model.masks[a]) for a in p2)
-        rep = replay_schedule(table, x, xh, schedule, dist, certificate=certificate, options=opts)
+        rep = replay(schedule, certificate=certificate)
         if not rep.keeps_certificate:  # the LMI switcher on the env's own states keeps it by construction
-            lmi = replay_schedule(table, x, xh, schedule, dist, options=opts, follow_lmi=True).lmi_schedule
-            schedule = tuple(int(s) for s in lmi)
-            rep = replay_schedule(table, x, xh, schedule, dist, certificate=certificate, options=opts)
+            schedule = tuple(int(s) for s in replay(schedule, follow_lmi=True).lmi_schedule)
+            rep = replay(schedule, certificate=certificate)
             source = "lmi"
     lower = min(lower * (1.0 - ROUNDOFF), rep.total, opts.diverge_penalty)
     cost = rep.total
     gap = (cost - lower) / cost if cost > 0 else 0.0
     return ScheduleBound(
         schedule=schedule,
+        topologies=rep.topologies,
         cost=float(cost),
         lower_bound=float(lower),
         gap=float(gap),
@@ -247,8 +259,8 @@ def hindsight_bound(
     """`best_schedule` of the env episode ``env.reset(seed=seed, options=reset_options)``.
 
     The episode of ``gym.make("coalenv/Platoon-v0", config=table.config, options=options)``:
-    its initial condition and disturbance come from `coalenv.episode.episode_realization`;
-    ``kwargs`` go to `best_schedule`.
+    its initial condition, disturbance and link failures come from
+    `coalenv.episode.episode_realization`; ``kwargs`` go to `best_schedule`.
     """
 
     opts = make_options(options, {})
@@ -261,6 +273,7 @@ def hindsight_bound(
         real.disturbance,
         certificate=certificate,
         options=opts,
+        links_up=real.links_up,
         **kwargs,
     )
 

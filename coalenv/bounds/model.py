@@ -10,6 +10,7 @@ import numpy as np
 
 from ..core import Disturbance
 from ..gains import GainTable
+from ..links import certified_within
 from ..simulation import EnvModel
 from ..switching import SwitchingRule
 from .results import ROUNDOFF
@@ -19,7 +20,8 @@ _THETA = 0.05
 
 
 class BoundsModel:
-    """Per gain table: the period maps, Gramians, link costs and the undisturbed bounds."""
+    """Per gain table: the period maps, Gramians, link costs, the topology applied within the links
+    that are up, and the undisturbed bounds."""
 
     def __init__(self, table: GainTable) -> None:
         em = EnvModel.for_table(table)
@@ -48,6 +50,13 @@ class BoundsModel:
         self.gain_l = em.gains_l[self.masks]
         self.b0 = em.b0
         self.weights = em.stage_weights
+        self.n_links = cfg.n_links
+        index = np.full(1 << cfg.n_links, -1, dtype=np.int64)
+        index[self.masks] = np.arange(K)
+        within = certified_within(em.valid)
+        self.within = np.where(within >= 0, index[np.maximum(within, 0)], -1)
+        """Per link bitmask: the index (in `masks`) of the certified topology applied when only
+        those links are up (`coalenv.links.certified_within`), -1 when there is none."""
         self._undisturbed: list[tuple[np.ndarray, np.ndarray]] = [(np.zeros((n, n)), np.zeros((n, n)))]
         self.rules: dict[str, SwitchingRule] = {}
 
@@ -88,8 +97,9 @@ def _sym(a: np.ndarray) -> np.ndarray:
     return 0.5 * (a + np.swapaxes(a, -1, -2))
 
 
-def _common_lower(model: BoundsModel, s_next, l_next, k_next, d, lin, const, disturbed: bool):
-    """One backward step of the state-cost lower bound: ``(S, l, k)`` below every topology's form.
+def _common_lower(model: BoundsModel, s_next, l_next, k_next, d, lin, const, disturbed: bool, sub=None):
+    """One backward step of the state-cost lower bound: ``(S, l, k)`` below every topology's form
+    (every topology in ``sub``, indices into ``model.masks``, when given: those the period can apply).
 
     Every topology's state-cost form over one period followed by the next bound
     ``(s_next, l_next, k_next)`` is ``(S_σ, l_σ, k_σ)`` on ``[1; ξ]``. The bound's
@@ -100,9 +110,13 @@ def _common_lower(model: BoundsModel, s_next, l_next, k_next, d, lin, const, dis
     Every topology's homogeneous form minus the bound is then checked by its least
     eigenvalue and the bound shifted down by any deficit (round-off).
     """
-    pt = model.phi_t  # (K, n, n), Φᵀ
+    pt, gram = model.phi_t, model.gram  # (K, n, n): Φᵀ and G
+    if sub is not None:
+        pt, gram = pt[sub], gram[sub]
+        if disturbed:
+            d, lin, const = d[sub], lin[sub], const[sub]
     phi = np.swapaxes(pt, 1, 2)
-    s = _sym(model.gram + pt @ s_next @ phi)  # G + Φᵀ S' Φ
+    s = _sym(gram + pt @ s_next @ phi)  # G + Φᵀ S' Φ
     if disturbed:
         sd = np.einsum("ij,kj->ki", s_next, d) + l_next  # S' d + l'
         lv = lin + np.einsum("kij,kj->ki", pt, sd)  # l + Φᵀ(S' d + l')
@@ -125,7 +139,7 @@ def _common_lower(model: BoundsModel, s_next, l_next, k_next, d, lin, const, dis
     dl = lv - lbar
     k_low = float((kv - np.einsum("ki,kij,kj->k", dl, dinv, dl)).min())
     # check [[k_σ - k, (l_σ - l̄)ᵀ], [l_σ - l̄, S_σ - S]] ⪰ 0 for every σ, shift by any deficit
-    h = np.empty((model.K, n + 1, n + 1))
+    h = np.empty((pt.shape[0], n + 1, n + 1))
     h[:, 0, 0] = kv - k_low
     h[:, 0, 1:] = dl
     h[:, 1:, 0] = dl
@@ -136,18 +150,45 @@ def _common_lower(model: BoundsModel, s_next, l_next, k_next, d, lin, const, dis
 
 
 class Episode:
-    """Per episode: the period maps' disturbance terms and the tail bounds of every period."""
+    """Per episode: the period maps' disturbance terms, what each request applies within the links
+    that are up, and the tail bounds of every period.
 
-    def __init__(self, model: BoundsModel, periods: int, dist: Disturbance | None) -> None:
+    With ``links_up`` (one bitmask per period, None: every link up) a request ``k`` (an index into
+    ``model.masks``) applies ``applied[j][k]`` in period ``j`` and is charged its own links; the
+    topologies a period can apply are those whose links are all up (``through[j]``, a mask over the
+    requests, and ``sub[j]``, their indices), and the lower bounds of the period are taken over
+    those only. All three are None for a period whose links are all up (every request applies itself).
+    """
+
+    def __init__(
+        self, model: BoundsModel, periods: int, dist: Disturbance | None, links_up: tuple[int, ...] | None = None
+    ) -> None:
         self.H = H = periods
         n = model.n
         self.disturbed = dist is not None
         self.touching: np.ndarray | None = None  # (C, H + 1, n + 1, n + 1): `touching_chain`s
+        every = (1 << model.n_links) - 1
+        self.applied: list[np.ndarray | None] = [None] * H
+        self.through: list[np.ndarray | None] = [None] * H
+        self.sub: list[np.ndarray | None] = [None] * H
+        for j, up in enumerate(links_up or ()):
+            if up != every:
+                self.applied[j] = model.within[model.masks & up]
+                self.through[j] = (model.masks & ~up) == 0  # requests that apply themselves
+                self.sub[j] = np.flatnonzero(self.through[j])
+        self.lossy = any(a is not None for a in self.applied)
         if dist is None:
             forms = model.undisturbed_forms(H)
             # per period j: the tail of H - j periods
             self.v0 = [(forms[H - j][0], None, 0.0) for j in range(H + 1)]
             self.lb = [(forms[H - j][1], None, 0.0) for j in range(H + 1)]
+            if self.lossy:  # the state-cost chain over the topologies each period can apply
+                zero = np.zeros(n)
+                lb = [self.lb[H]]
+                for j in range(H - 1, -1, -1):
+                    s, _, _ = _common_lower(model, lb[-1][0], zero, 0.0, None, None, None, False, self.sub[j])
+                    lb.append((s, None, 0.0))
+                self.lb = lb[::-1]
             self.d = self.lin = self.const = None
             return
         self.d, self.lin, self.const = _disturbance_terms(model, dist, H)
@@ -157,7 +198,7 @@ class Episode:
         i0 = model.i0
         for j in range(H - 1, -1, -1):
             s_n, l_n, k_n = lb[-1]
-            lb.append(_common_lower(model, s_n, l_n, k_n, self.d[j], self.lin[j], self.const[j], disturbed=True))
+            lb.append(_common_lower(model, s_n, l_n, k_n, self.d[j], self.lin[j], self.const[j], True, self.sub[j]))
             if i0 is not None:
                 s_n, l_n, k_n = v0[-1]
                 pt, d = model.phi_t[i0], self.d[j, i0]
@@ -173,6 +214,11 @@ class Episode:
                 v0.append(v0[-1])
         self.v0 = v0[::-1]
         self.lb = lb[::-1]
+
+    def applies(self, j: int, k: int) -> int:
+        """The topology (index into ``model.masks``) that request ``k`` applies in period ``j``."""
+        a = self.applied[j]
+        return k if a is None else int(a[k])
 
 
 def _disturbance_terms(model: BoundsModel, dist: Disturbance, H: int):
@@ -271,8 +317,9 @@ def _homogeneous(form, n: int) -> np.ndarray:
 def touching_chain(model: BoundsModel, ep: Episode, states: np.ndarray, slack: float) -> np.ndarray:
     """Lower bounds ``T_j`` on the whole cost to go (links included), each tight near ``states[j]``.
 
-    Built backwards: ``T_H = 0``, ``T_j ⪯ Q_σ + F_σᵀ T_{j+1} F_σ`` for every topology
-    (`_touching_lower` at ``[1; states[j]]``), so ``[1; ξ]ᵀT_j[1; ξ]`` bounds the cost to go of
+    Built backwards: ``T_H = 0``, ``T_j ⪯ Q_σ + F_σᵀ T_{j+1} F_σ`` for every topology the period
+    can apply (`_touching_lower` at ``[1; states[j]]``; a request whose links are partly down pays at
+    least the links of the topology it applies), so ``[1; ξ]ᵀT_j[1; ξ]`` bounds the cost to go of
     every tail schedule from every state, however far from ``states[j]`` (there it is loose).
     A chain of touching forms can compound their looseness away from their points; where
     ``T_j`` falls below the state-cost chain of `Episode` at ``states[j]``, that chain (also a
@@ -282,6 +329,8 @@ def touching_chain(model: BoundsModel, ep: Episode, states: np.ndarray, slack: f
     out = np.zeros((H + 1, n + 1, n + 1))
     for j in range(H - 1, -1, -1):
         q, f = _period_maps(model, ep, j)
+        if ep.sub[j] is not None:
+            q, f = q[ep.sub[j]], f[ep.sub[j]]
         z = np.concatenate([[1.0], states[j]])
         out[j] = _touching_lower(_sym(q + np.swapaxes(f, 1, 2) @ out[j + 1] @ f), z, slack)
         fallback = _homogeneous(ep.lb[j], n)
@@ -300,10 +349,12 @@ def form_value(form, x: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------ paths through the model
 def model_cost(model: BoundsModel, ep: Episode, xi0: np.ndarray, path: list[int]) -> float:
+    """The cost of the requests ``path`` (indices into ``model.masks``) in the model's arithmetic."""
     x = xi0.copy()
     total = 0.0
-    for j, a in enumerate(path):
-        total += float(x @ model.gram[a] @ x) + model.comm[a]
+    for j, k in enumerate(path):
+        a = ep.applies(j, k)
+        total += float(x @ model.gram[a] @ x) + model.comm[k]
         y = model.phi_t[a].T @ x
         if ep.disturbed:
             total += float(2.0 * ep.lin[j, a] @ x + ep.const[j, a])
@@ -313,25 +364,28 @@ def model_cost(model: BoundsModel, ep: Episode, xi0: np.ndarray, path: list[int]
 
 
 def path_states(model: BoundsModel, ep: Episode, xi0: np.ndarray, path: list[int]) -> np.ndarray:
-    """``ξ`` at the start of every period along ``path``, ``(H, n)``."""
+    """``ξ`` at the start of every period along the requests ``path``, ``(H, n)``."""
     out = np.empty((len(path), model.n))
     x = xi0.copy()
-    for j, a in enumerate(path):
+    for j, k in enumerate(path):
+        a = ep.applies(j, k)
         out[j] = x
         x = model.phi_t[a].T @ x + (ep.d[j, a] if ep.disturbed else 0.0)
     return out
 
 
 def lmi_path(model: BoundsModel, ep: Episode, xi0: np.ndarray, rho0: float, rule: SwitchingRule) -> list[int]:
-    """The LMI switcher on the model's states (certified for every certificate: it never raises ``r``)."""
+    """The LMI switcher's requests on the model's states (certified for every certificate: a request
+    never has a larger ``r`` than the topology applied before it)."""
     nx, nu = model.config.n_x, model.config.n_u
     x, rho, cur = xi0.copy(), rho0, model.i_full
     path = []
     for j in range(ep.H):
         r = rule.costs(x[:nx] + x[nx + nu :], x[nx : nx + nu], rho)
         b = int(np.argmin(r))
-        a = cur if r[cur] <= r[b] else b
-        path.append(a)
+        k = cur if r[cur] <= r[b] else b
+        path.append(k)
+        a = ep.applies(j, k)
         y = model.phi_t[a].T @ x
         x = y + ep.d[j, a] if ep.disturbed else y
         rho = model.rho_a[a] * rho + model.rho_b[a]

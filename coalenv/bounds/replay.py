@@ -16,7 +16,12 @@ from .model import model_of
 from .results import Replay
 
 
-def check_inputs(table, x0, xhat0, horizon_steps, disturbance):
+def check_inputs(table, x0, xhat0, horizon_steps, disturbance, links_up=None):
+    """``(config, x0, xhat0, periods, disturbance, links_up)`` checked, each refused by name.
+
+    ``links_up`` comes back as a tuple of ints, or None when it is None or has every link up in
+    every period (the reliable episode).
+    """
     if not isinstance(table, GainTable):
         raise ConfigTypeError(f"table: expected a GainTable but found {type(table).__name__}")
     cfg = table.config
@@ -58,7 +63,34 @@ def check_inputs(table, x0, xhat0, horizon_steps, disturbance):
                 )
             parts.append(np.ascontiguousarray(a))
         dist = Disturbance(*parts)
-    return cfg, x, xh, periods, dist
+    return cfg, x, xh, periods, dist, check_links_up(table, links_up, periods)
+
+
+def check_links_up(table: GainTable, links_up, periods: int) -> tuple[int, ...] | None:
+    """``links_up`` as a tuple of ``periods`` link bitmasks (None: every link up in every period)."""
+    if links_up is None:
+        return None
+    n_links = table.config.n_links
+    every = (1 << n_links) - 1
+    want = f"{periods} link bitmasks in [0, {every}] (one per period)"
+    if isinstance(links_up, (str, bytes)) or not hasattr(links_up, "__len__"):
+        raise ConfigTypeError(f"links_up: expected {want} or None but found {type(links_up).__name__}")
+    arr = np.asarray(links_up)
+    if arr.ndim != 1 or arr.size != periods:
+        raise ConfigError(f"links_up: expected {want} but found shape {arr.shape}")
+    if arr.size and (arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer)):
+        raise ConfigTypeError(f"links_up: expected {want} but found values of type {arr.dtype}")
+    if arr.size and (arr.min() < 0 or arr.max() > every):
+        raise ConfigError(f"links_up: expected {want} but found {arr.min()}..{arr.max()}")
+    up = tuple(int(u) for u in arr)
+    if all(u == every for u in up):
+        return None
+    if 0 not in table:
+        raise ConfigError(
+            "links_up: links are down in some period but the design dropped the topology without links, "
+            "which a platoon whose links are all down must apply"
+        )
+    return up
 
 
 def _period_disturbance(dist: Disturbance | None, j: int, T: int) -> Disturbance | None:
@@ -83,6 +115,7 @@ def replay_schedule(
     options: EnvOptions | dict | None = None,
     follow_lmi: bool = False,
     with_r: bool = True,
+    links_up=None,
 ) -> Replay:
     """Run ``schedule`` (one link bitmask per period) through `PlatoonCore` exactly as the env does.
 
@@ -95,10 +128,15 @@ def replay_schedule(
     (`certificate_allows`). ``follow_lmi=True`` ignores ``schedule``'s masks and lets the
     LMI switcher choose on the replayed states (its length still sets the periods).
     ``with_r=False`` skips ``r`` when no certificate asks for it (``Replay.r`` is then empty).
+    ``links_up`` (one link bitmask per period of the schedule, as
+    `coalenv.episode.EpisodeRealization.links_up`; None: every link up) fails links as the env
+    does: a request ``m`` applies the certified topology within ``m & links_up[j]`` and is
+    charged for ``m``; the certificate compares ``r`` of the request with ``r`` of the topology
+    applied before it, as the shield does.
     """
     sched = [int(s) for s in schedule]
-    cfg, x, xh, periods, dist = check_inputs(
-        table, x0, xhat0, max(1, len(sched)) * table.config.period_steps, disturbance
+    cfg, x, xh, periods, dist, up = check_inputs(
+        table, x0, xhat0, max(1, len(sched)) * table.config.period_steps, disturbance, links_up
     )
     opts = make_options(options, {})
     budget = certificate_budget(certificate)
@@ -122,6 +160,7 @@ def replay_schedule(
     r0 = None
     rs = []
     lmi = []
+    applied = []
     for j, mask in enumerate(sched):
         xi = core.xi[0]
         current = int(core.topology[0])
@@ -136,7 +175,10 @@ def replay_schedule(
             if budget is not None:
                 ok, spent = certificate_allows(r_all[current], r_all[mask], spent, budget, r0)
                 keeps = keeps and ok
-        res = core.advance_one(mask, _period_disturbance(dist, j, cfg.period_steps))
+        top = mask if up is None else int(model.masks[model.within[mask & up[j]]])
+        applied.append(top)
+        charged = None if top == mask else mask  # the env charges the links requested
+        res = core.advance_one(top, _period_disturbance(dist, j, cfg.period_steps), charged=charged)
         jx += res.J_x
         je += res.J_e
         comm += res.comm
@@ -153,6 +195,7 @@ def replay_schedule(
         np.array(rs).reshape(len(rs), model.K),
         keeps if budget is not None else None,
         tuple(lmi) if follow_lmi else None,
+        tuple(applied),
     )
 
 

@@ -16,7 +16,10 @@ class ScheduleBound:
     """The cheapest schedule found for one episode, its simulated cost and a certified lower bound."""
 
     schedule: tuple[int, ...]
-    """Link bitmask of every period, in order."""
+    """Link bitmask requested in every period, in order (what a policy would ask the env for)."""
+    topologies: tuple[int, ...]
+    """Link bitmask applied in every period: the certified topology within the requested links that
+    are up (`coalenv.links`; ``schedule`` itself when no link fails), the env's ``info["topology"]``."""
     cost: float
     """What the schedule costs: ``J_x + J_e + comm`` summed over the episode, simulated through
     `coalenv.core.PlatoonCore` as the env charges it (``Σ info["cost_total"]``)."""
@@ -59,6 +62,8 @@ class Replay(NamedTuple):
     """Every decision keeps the certificate (None without one)."""
     lmi_schedule: tuple[int, ...] | None
     """With ``follow_lmi=True``: the LMI switcher's choices made on the replayed states."""
+    topologies: tuple[int, ...]
+    """The topology applied in every period run (the request within the links that are up)."""
 
 
 __all__ = ["ROUNDOFF", "Replay", "ScheduleBound"]

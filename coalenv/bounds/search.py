@@ -93,6 +93,29 @@ class Search:
         after = np.where(stay, spent[:, None], after)
         return ok, after
 
+    def worth_expanding(self, j: int, ok: np.ndarray, after: np.ndarray) -> np.ndarray:
+        """The allowed requests of period ``j`` worth a child, ``(B, K)``, when some links are down.
+
+        A request applies the certified topology within its links that are up and pays for all
+        of its links. Free, a request with a link down costs more than requesting what it applies,
+        for the same dynamics: only the requests whose links are all up are kept. Certified, such a
+        request can be what the certificate allows (its ``r`` is compared, not the applied one's):
+        among the allowed requests that apply the same topology, one that another beats on both the
+        link cost and the budget spent after (ties: the lower index) is dropped, with proof (the
+        same state, a larger or equal cost and a smaller or equal set of allowed tails).
+        """
+        m, ep = self.m, self.ep
+        if self.budget is None:
+            return ok & ep.through[j][None, :]
+        amap, comm, K = ep.applied[j], m.comm, m.K
+        same = (amap[:, None] == amap[None, :]) & ~np.eye(K, dtype=bool)  # [k, k']
+        first = np.arange(K)[None, :] < np.arange(K)[:, None]  # k' < k
+        spent = np.zeros_like(after) if math.isinf(self.cap) else after  # an infinite budget never runs out
+        le = (comm[None, :] <= comm[:, None])[None] & (spent[:, None, :] <= spent[:, :, None])
+        lt = (comm[None, :] < comm[:, None])[None] | (spent[:, None, :] < spent[:, :, None])
+        beaten = (ok[:, None, :] & same[None] & le & (lt | first[None])).any(axis=2)
+        return ok & ~beaten
+
     def run(self, best: float, best_path: list[int] | None, rel_gap: float, max_frontier: int):
         m, ep = self.m, self.ep
         H, K, n = ep.H, m.K, m.n
@@ -133,17 +156,24 @@ class Search:
                 break
             # children, in chunks; each is pruned by its own bound before it is kept
             keep_parts = []
+            amap = ep.applied[j]  # None: every request applies itself
             for a in range(0, x.shape[0], max(1, _CHUNK_CHILDREN // K)):
                 sl = slice(a, a + max(1, _CHUNK_CHILDREN // K))
                 xs = x[sl]
                 bsz = xs.shape[0]
                 y = (xs @ m.phi_cat).reshape(bsz, K, n)
-                q = np.einsum("bkj,bj->bk", (xs @ m.gram_cat).reshape(bsz, K, n), xs) + m.comm
+                q = np.einsum("bkj,bj->bk", (xs @ m.gram_cat).reshape(bsz, K, n), xs)
+                if amap is None:
+                    q = q + m.comm
                 if ep.disturbed:
                     y += ep.d[j][None]
                     q += 2.0 * xs @ ep.lin[j].T + ep.const[j]
+                ok_c = ok[sl]
+                if amap is not None:  # request k moves as amap[k] does and pays its own links
+                    y, q = y[:, amap], q[:, amap] + m.comm
+                    ok_c = self.worth_expanding(j, ok_c, after[sl])
                 gc = g[sl][:, None] + q
-                bi, ki = np.nonzero(ok[sl])
+                bi, ki = np.nonzero(ok_c)
                 cx, cg = y[bi, ki], gc[bi, ki]
                 if j + 1 == H:
                     ctb, cv0, clink = np.zeros(bi.size), None, None
@@ -153,27 +183,29 @@ class Search:
                 bound_lb = min(bound_lb, dropped)
                 sel = np.flatnonzero(ck)
                 bi_s, ki_s = bi[sel], ki[sel]
+                ai_s = ki_s if amap is None else amap[ki_s]  # the topology applied
                 keep_parts.append(
                     (
                         cx[sel],
                         cg[sel],
-                        m.rho_a[ki_s] * rho[sl][bi_s] + m.rho_b[ki_s],
-                        ki_s,
+                        m.rho_a[ai_s] * rho[sl][bi_s] + m.rho_b[ai_s],
+                        ai_s,
                         after[sl][bi_s, ki_s],
                         a + bi_s,  # position among this level's open rows
+                        ki_s,  # the request
                         ctb[sel],
                         None if cv0 is None else cv0[sel],
                         None if clink is None else clink[sel],
                     )
                 )
             cols = list(zip(*keep_parts))
-            x, g, rho, cur, spent, par = (np.concatenate(c) for c in cols[:6])
-            tb = np.concatenate(cols[6])
-            v0 = None if cols[7][0] is None else np.concatenate(cols[7])
-            link = None if cols[8][0] is None else np.concatenate(cols[8])
+            x, g, rho, cur, spent, par, req = (np.concatenate(c) for c in cols[:7])
+            tb = np.concatenate(cols[7])
+            v0 = None if cols[8][0] is None else np.concatenate(cols[8])
+            link = None if cols[9][0] is None else np.concatenate(cols[9])
             # parents index this level's open rows; map them to the level's kept rows
             parents.append(idx[par])
-            acts.append(cur.copy())
+            acts.append(req)
             if x.shape[0] > max_frontier:
                 order = np.argsort(g + tb, kind="stable")
                 cut = order[max_frontier:]
