@@ -1,6 +1,7 @@
 """Perfect-information bounds (`coalenv.bounds`): exact against brute force, below every policy,
 and the schedules really cost and certify what they say when replayed through the envs."""
 
+import dataclasses
 import itertools
 import math
 
@@ -20,10 +21,14 @@ from coalenv.episode import (
     paper_initial_condition,
 )
 from coalenv.errors import CoalenvError, ConfigError, ConfigTypeError
+from coalenv.links import certified_within
+from coalenv.scenarios import get as get_scenario
 from coalenv.switching import SwitchingRule
 
 NOISY = {"leader": "random", "process_noise": 0.02, "measurement_noise": 0.01}
 NOISE = {"process_noise": 0.02, "measurement_noise": 0.01}
+LOSSY = {"link_loss": 0.3}
+BURSTY_NOISY = {**NOISY, "link_loss": 0.3, "link_burst": 3.0}
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +107,15 @@ def test_bad_arguments_name_the_field(paper_table):
 # ------------------------------------------------------- the realization
 @pytest.mark.parametrize(
     "opts,reset_options",
-    [({}, None), (NOISY, None), ({"leader": "sine", "process_noise": 0.01}, "given"), ({"initial": "paper"}, None)],
+    [
+        ({}, None),
+        (NOISY, None),
+        ({"leader": "sine", "process_noise": 0.01}, "given"),
+        ({"initial": "paper"}, None),
+        (LOSSY, None),
+        (BURSTY_NOISY, "given"),
+        ({"link_loss": 0.2, "link_burst": 2.0, "process_noise": 0.01}, None),
+    ],
 )
 def test_episode_realization_is_what_the_env_draws(paper_table, opts, reset_options):
     cfg = paper_table.config
@@ -119,14 +132,32 @@ def test_episode_realization_is_what_the_env_draws(paper_table, opts, reset_opti
     np.testing.assert_array_equal(real.x0, start["x"])
     np.testing.assert_allclose(real.xhat0, start["xhat"], rtol=0, atol=1e-15)
     assert (real.disturbance is None) == (not EnvOptions(**opts).disturbed)
-    costs = []
+    assert (real.links_up is None) == (EnvOptions(**opts).link_loss == 0)
+    costs, applied, failed = [], [], 0
     for a in actions:
         *_, te, tr, info = env.step(a)
         costs.append(info["cost_total"])
+        applied.append(info["topology"])
+        failed += info["links_failed"] != 0
         if te or tr:
             break
-    rep = replay_schedule(paper_table, real.x0, real.xhat0, actions[: len(costs)], real.disturbance, options=opts)
+    rep = replay_schedule(
+        paper_table,
+        real.x0,
+        real.xhat0,
+        actions[: len(costs)],
+        real.disturbance,
+        options=opts,
+        links_up=real.links_up,
+    )
     assert rep.total == pytest.approx(sum(costs), rel=1e-13)
+    assert list(rep.topologies) == applied
+    if (
+        real.links_up is not None
+    ):  # the env's topology is the certified one within the links the realization says are up
+        within = certified_within(env.unwrapped.model.valid)
+        assert applied == [int(within[a & up]) for a, up in zip(actions, real.links_up)]
+        assert failed > 0
     if real.disturbance is not None:  # another seed draws another disturbance
         other = episode_realization(cfg, opts, 12, given).disturbance
         assert not np.array_equal(other.leader, real.disturbance.leader) or not np.array_equal(
@@ -135,8 +166,11 @@ def test_episode_realization_is_what_the_env_draws(paper_table, opts, reset_opti
 
 
 # ------------------------------------------------------------ brute force
-def brute_force(table, x0, xhat0, periods, dist, budget, worst_case="auto"):
-    """Every schedule through the core (one row each); the certificate's rule restated here."""
+def brute_force(table, x0, xhat0, periods, dist, budget, worst_case="auto", links_up=None):
+    """Every schedule through the core (one row each); the certificate's rule restated here.
+
+    With ``links_up`` a request applies the certified topology within its links that are up and
+    pays for its own links; the certificate compares the request with the topology applied before."""
     cfg = table.config
     T = cfg.period_steps
     masks = table.masks
@@ -169,7 +203,13 @@ def brute_force(table, x0, xhat0, periods, dist, budget, worst_case="auto"):
                 None if dist.process is None else np.repeat(dist.process[None, sl], R, axis=0),
                 None if dist.measurement is None else np.repeat(dist.measurement[None, sl], R, axis=0),
             )
-        total += core.advance(scheds[:, j], d).total
+        if links_up is None:
+            total += core.advance(scheds[:, j], d).total
+        else:
+            valid = np.zeros(1 << cfg.n_links, dtype=bool)
+            valid[masks] = True
+            applied = certified_within(valid)[scheds[:, j] & links_up[j]]
+            total += core.advance(applied, d, charged=scheds[:, j]).total
     return scheds, total, feasible
 
 
@@ -200,6 +240,90 @@ def test_the_bound_is_the_brute_force_optimum(small_tables, n_cars, periods, opt
             assert ok[int(np.flatnonzero((scheds == b.schedule).all(axis=1))[0])]
             certified_differs |= cbest > best * (1 + 1e-6)
     assert certified_differs  # the certificate did bind somewhere: the comparison is not vacuous
+
+
+@pytest.mark.parametrize("n_cars,periods", [(2, 5), (3, 4)])
+@pytest.mark.parametrize("opts", [{"link_loss": 0.4}, {**NOISY, "link_loss": 0.4, "link_burst": 2.0}])
+def test_the_bound_with_link_failures_is_the_brute_force_optimum(small_tables, n_cars, periods, opts):
+    table = small_tables[n_cars]
+    cfg = table.config
+    o = EnvOptions(**opts, horizon_s=periods * cfg.period_steps * cfg.ts)
+    every = (1 << cfg.n_links) - 1
+    links_fail = failures_bind = certified_differs = requests_a_down_link = False
+    for seed in (0, 1, 2):
+        real = episode_realization(cfg, o, seed)
+        if real.links_up is None:
+            continue
+        args = (table, real.x0, real.xhat0, periods, real.disturbance)
+        scheds, total, _ = brute_force(*args, None, links_up=real.links_up)
+        _, reliable, _ = brute_force(*args, None)
+        free = hindsight_bound(table, o, seed)
+        best = total.min()
+        assert free.cost == pytest.approx(best, rel=1e-10)
+        assert free.lower_bound <= best <= free.cost * (1 + 1e-12)
+        assert free.gap <= 2e-9 and free.exact
+        i = int(np.flatnonzero((scheds == free.schedule).all(axis=1))[0])
+        assert total[i] == pytest.approx(best, rel=1e-10)
+        # free, a request is never worth a link that is down: the schedule applies what it asks for
+        assert free.topologies == free.schedule
+        assert all(m & ~up == 0 for m, up in zip(free.schedule, real.links_up))
+        failures_bind |= best > reliable.min() * (1 + 1e-9)
+        for cert, budget in (("paper", 0.0), (0.05, 0.05)):
+            _, _, ok = brute_force(*args, budget, links_up=real.links_up)
+            b = hindsight_bound(table, o, seed, certificate=cert)
+            cbest = total[ok].min()
+            assert b.cost == pytest.approx(cbest, rel=1e-10), (seed, cert)
+            assert b.lower_bound <= cbest * (1 + 1e-12) and b.keeps_certificate
+            assert ok[int(np.flatnonzero((scheds == b.schedule).all(axis=1))[0])]
+            certified_differs |= cbest > best * (1 + 1e-6)
+            requests_a_down_link |= b.schedule != b.topologies
+        links_fail |= any(up != every for up in real.links_up)
+    assert links_fail and failures_bind and certified_differs  # the comparisons are not vacuous
+    if n_cars == 3:
+        assert requests_a_down_link  # a certified request can be worth a link that is down
+
+
+def test_links_all_up_give_the_reliable_bound_exactly(paper_table):
+    x0, xh = paper_initial_condition()
+    every = (1 << paper_table.config.n_links) - 1
+    real = episode_realization(paper_table.config, NOISE, 3)
+    for args in ((x0, xh, 2000, None), (real.x0, real.xhat0, 2000, real.disturbance)):
+        for cert in (None, "paper"):
+            a = best_schedule(paper_table, *args, certificate=cert)
+            b = best_schedule(paper_table, *args, certificate=cert, links_up=[every] * 20)
+            assert dataclasses.replace(a, seconds=0.0) == dataclasses.replace(b, seconds=0.0)
+            assert a.topologies == a.schedule
+    # and a reliable env episode has no links to draw: its realization says so
+    assert real.links_up is None
+
+
+def test_bad_links_up_is_refused_by_name(paper_table, small_tables):
+    x0, xh = paper_initial_condition()
+    for bad, exc, msg in (
+        (
+            [7] * 4,
+            ConfigError,
+            r"links_up: expected 5 link bitmasks in \[0, 7\] \(one per period\) but found shape \(4,\)",
+        ),
+        ([7, 7, 8, 7, 7], ConfigError, r"links_up: expected 5 link bitmasks .* but found 7\.\.8"),
+        ([7, 7, -1, 7, 7], ConfigError, r"links_up: expected 5 link bitmasks .* but found -1\.\.7"),
+        ([True] * 5, ConfigTypeError, r"links_up: expected 5 link bitmasks .* values of type bool"),
+        ([7.0] * 5, ConfigTypeError, r"links_up: expected 5 link bitmasks .* values of type float64"),
+        ("77777", ConfigTypeError, r"links_up: expected 5 link bitmasks .* or None but found str"),
+        (7, ConfigTypeError, r"links_up: expected 5 link bitmasks .* or None but found int"),
+    ):
+        with pytest.raises(exc, match=msg):
+            best_schedule(paper_table, x0, xh, 500, links_up=bad)
+    with pytest.raises(ConfigError, match=r"links_up: expected 2 link bitmasks"):
+        replay_schedule(paper_table, x0, xh, [7, 7], links_up=[7])
+    t2 = small_tables[2]
+    no_l0 = dataclasses.replace(t2, gains={m: g for m, g in t2.gains.items() if m != 0}, dropped={0: "test"})
+    x2 = np.ones(6)
+    with pytest.raises(
+        ConfigError, match="links_up: links are down in some period but the design dropped the topology"
+    ):
+        best_schedule(no_l0, x2, x2, 300, links_up=[1, 0, 1])
+    assert best_schedule(no_l0, x2, x2, 300, links_up=[1, 1, 1]).schedule == (1, 1, 1)  # every link up: reliable
 
 
 def test_a_truncated_search_keeps_a_valid_bound(paper_table):
@@ -281,6 +405,38 @@ def test_replayed_through_the_envs(paper_table, opts):
         assert not any(i["shielded"] for i in infos)  # the shield never replaced an action
         assert applied == list(paper.schedule)
         assert total == pytest.approx(paper.cost, rel=1e-12)
+
+
+@pytest.mark.parametrize("name", ["lossy", "bursty"])
+def test_lossy_bounds_replay_through_the_envs_and_stay_below_the_lmi_switcher(name):
+    from baselines import LMISwitcher
+
+    s = get_scenario(name)
+    table = s.gain_table()
+    noisy = {**s.env_options, **NOISE}
+    requests_a_down_link = failed = False
+    for opts, seed in ((dict(s.env_options), 0), (dict(s.env_options), 1), (noisy, 1)):
+        free = hindsight_bound(table, opts, seed)
+        total, applied, infos = env_episode(table, opts, seed, actions=free.schedule)
+        assert total == pytest.approx(free.cost, rel=1e-12)
+        assert applied == list(free.topologies) == list(free.schedule)
+        assert free.lower_bound <= free.cost
+        lmi = LMISwitcher.from_env(gym.make("coalenv/Platoon-v0", config=s.config, gain_table=table, **opts))
+        c_lmi = env_episode(table, opts, seed, policy=lmi)[0]
+        for cert, budget in (("paper", 0.0), (0.1, 0.1)):
+            b = hindsight_bound(table, opts, seed, certificate=cert)
+            total, applied, infos = env_episode(
+                table, {**opts, "shield_budget": budget}, seed, actions=b.schedule, env_id="coalenv/PlatoonShielded-v0"
+            )
+            assert not any(i["shielded"] for i in infos)  # the shield never replaced a request
+            assert [i["requested_topology"] for i in infos] == list(b.schedule)
+            assert applied == list(b.topologies)
+            assert total == pytest.approx(b.cost, rel=1e-12)
+            assert free.lower_bound <= free.cost <= b.cost * (1 + 1e-12) <= c_lmi * (1 + 1e-12)
+            assert b.lower_bound <= b.cost
+            requests_a_down_link |= b.schedule != b.topologies
+            failed |= any(i["links_failed"] for i in infos)
+    assert failed and requests_a_down_link
 
 
 def test_budgeted_schedules_keep_their_budget_in_the_envs_numbers(paper_table):

@@ -48,3 +48,17 @@ def test_room_captured_is_zero_for_lmi_and_one_for_the_bound(doc):
 def test_bad_hindsight_rows_are_refused_by_name(bad):
     with pytest.raises(ConfigError, match="hindsight"):
         evaluate(["lmi", bad], RunConfig(), episodes=2)
+
+
+@pytest.mark.parametrize("links", [{"link_loss": 0.2}, {"link_loss": 0.2, "link_burst": 4.0}])
+def test_hindsight_rows_on_failing_links_bound_the_lmi_switcher(links):
+    from coalenv.episode import EnvOptions
+
+    doc = evaluate(["lmi", "hindsight", "hindsight:paper"], RunConfig(env=EnvOptions(**links)), episodes=3)
+    pol = doc["policies"]
+    rows = zip(*(pol[n]["per_episode"] for n in ("lmi", "hindsight", "hindsight:paper")))
+    for lmi, free, paper in rows:
+        # the LMI switcher is certified behind failing links too: no certified schedule costs less than the best
+        assert free["lower_bound"] <= free["total"] <= paper["total"] * (1 + 1e-12) <= lmi["total"] * (1 + 1e-12)
+        assert paper["lower_bound"] <= paper["total"]
+    assert pol["hindsight"]["total"]["mean"] < pol["lmi"]["total"]["mean"]
