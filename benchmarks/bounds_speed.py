@@ -4,7 +4,7 @@ Usage: python benchmarks/bounds_speed.py [--episodes 20] [--n6-episodes 3]
 
 For the paper's platoon (N = 4, 20 periods) and env episodes ``seed = 0..episodes-1``
 (random initial conditions from the env's distribution, `coalenv.bounds.hindsight_bound`):
-per option set (undisturbed, noise, leader profiles with noise) and certificate
+per option set (undisturbed, noise, leader profiles with noise, failing links) and certificate
 (free, ``"paper"``, budget 0.05), the median and largest time per episode, the largest
 certified gap, and the bound against the LMI switcher on the same episodes. Then the
 paper's initial condition for several budgets, and N = 6 on a few episodes (box and
@@ -40,17 +40,27 @@ OPTION_SETS = [
     ("leader random + noise", {"leader": "random", **NOISE}),
     ("leader brake", {"leader": "brake"}),
     ("leader sine", {"leader": "sine"}),
+    ("links lost 0.2", {"link_loss": 0.2}),
+    ("links bursty 0.2 / 4 + noise", {"link_loss": 0.2, "link_burst": 4.0, **NOISE}),
 ]
 CERTIFICATES = [None, "paper", 0.05]
 
 
 def lmi_cost(table, opts: dict, seed: int) -> float:
-    """The LMI switcher on the same episode, through the core (what the env charges)."""
+    """The LMI switcher on the same episode (its links too), through the core (what the env charges)."""
     o = EnvOptions(**opts)
     real = episode_realization(table.config, o, seed)
     periods = int(np.ceil(o.horizon_s / table.config.ts / table.config.period_steps))
     rep = replay_schedule(
-        table, real.x0, real.xhat0, [0] * periods, real.disturbance, options=o, follow_lmi=True, with_r=False
+        table,
+        real.x0,
+        real.xhat0,
+        [0] * periods,
+        real.disturbance,
+        options=o,
+        follow_lmi=True,
+        with_r=False,
+        links_up=real.links_up,
     )
     return rep.total
 

@@ -213,6 +213,33 @@ def brute_force(table, x0, xhat0, periods, dist, budget, worst_case="auto", link
     return scheds, total, feasible
 
 
+def check_brute_force(table, o, seed, periods, certificates):
+    """`hindsight_bound` of one env episode, free and under each ``(certificate, budget)``, against
+    brute force over every schedule (links failing as the realization says); returns
+    ``(realization, free bound, brute-force optimum, [(certified bound, certified optimum)])``."""
+    real = episode_realization(table.config, o, seed)
+    args = (table, real.x0, real.xhat0, periods, real.disturbance)
+    scheds, total, _ = brute_force(*args, None, links_up=real.links_up)
+    free = hindsight_bound(table, o, seed)
+    best = total.min()
+    assert free.cost == pytest.approx(best, rel=1e-10)
+    assert free.lower_bound <= best <= free.cost * (1 + 1e-12)
+    assert free.gap <= 2e-9 and free.exact
+    # its schedule is one whose brute-force cost is the minimum
+    i = int(np.flatnonzero((scheds == free.schedule).all(axis=1))[0])
+    assert total[i] == pytest.approx(best, rel=1e-10)
+    certified = []
+    for cert, budget in certificates:
+        _, _, ok = brute_force(*args, budget, links_up=real.links_up)
+        b = hindsight_bound(table, o, seed, certificate=cert)
+        cbest = total[ok].min()
+        assert b.cost == pytest.approx(cbest, rel=1e-10), (seed, cert)
+        assert b.lower_bound <= cbest * (1 + 1e-12) and b.keeps_certificate
+        assert ok[int(np.flatnonzero((scheds == b.schedule).all(axis=1))[0])]
+        certified.append((b, cbest))
+    return real, free, best, certified
+
+
 @pytest.mark.parametrize("n_cars,periods", [(2, 5), (3, 4)])
 @pytest.mark.parametrize("opts", [{}, NOISY])
 def test_the_bound_is_the_brute_force_optimum(small_tables, n_cars, periods, opts):
@@ -221,24 +248,10 @@ def test_the_bound_is_the_brute_force_optimum(small_tables, n_cars, periods, opt
     o = EnvOptions(**opts, horizon_s=periods * cfg.period_steps * cfg.ts)
     certified_differs = False
     for seed in (0, 1):
-        real = episode_realization(cfg, o, seed)
-        scheds, total, _ = brute_force(table, real.x0, real.xhat0, periods, real.disturbance, None)
-        free = hindsight_bound(table, o, seed)
-        best = total.min()
-        assert free.cost == pytest.approx(best, rel=1e-10)
-        assert free.lower_bound <= best <= free.cost * (1 + 1e-12)
-        assert free.gap <= 2e-9 and free.exact
-        # its schedule is one whose brute-force cost is the minimum
-        i = int(np.flatnonzero((scheds == free.schedule).all(axis=1))[0])
-        assert total[i] == pytest.approx(best, rel=1e-10)
-        for cert, budget in (("paper", 0.0), (0.002, 0.002), (0.05, 0.05)):
-            _, _, ok = brute_force(table, real.x0, real.xhat0, periods, real.disturbance, budget)
-            b = hindsight_bound(table, o, seed, certificate=cert)
-            cbest = total[ok].min()
-            assert b.cost == pytest.approx(cbest, rel=1e-10), (seed, cert)
-            assert b.lower_bound <= cbest * (1 + 1e-12) and b.keeps_certificate
-            assert ok[int(np.flatnonzero((scheds == b.schedule).all(axis=1))[0])]
-            certified_differs |= cbest > best * (1 + 1e-6)
+        _, _, best, certified = check_brute_force(
+            table, o, seed, periods, (("paper", 0.0), (0.002, 0.002), (0.05, 0.05))
+        )
+        certified_differs |= any(cbest > best * (1 + 1e-6) for _, cbest in certified)
     assert certified_differs  # the certificate did bind somewhere: the comparison is not vacuous
 
 
@@ -251,32 +264,15 @@ def test_the_bound_with_link_failures_is_the_brute_force_optimum(small_tables, n
     every = (1 << cfg.n_links) - 1
     links_fail = failures_bind = certified_differs = requests_a_down_link = False
     for seed in (0, 1, 2):
-        real = episode_realization(cfg, o, seed)
-        if real.links_up is None:
-            continue
-        args = (table, real.x0, real.xhat0, periods, real.disturbance)
-        scheds, total, _ = brute_force(*args, None, links_up=real.links_up)
-        _, reliable, _ = brute_force(*args, None)
-        free = hindsight_bound(table, o, seed)
-        best = total.min()
-        assert free.cost == pytest.approx(best, rel=1e-10)
-        assert free.lower_bound <= best <= free.cost * (1 + 1e-12)
-        assert free.gap <= 2e-9 and free.exact
-        i = int(np.flatnonzero((scheds == free.schedule).all(axis=1))[0])
-        assert total[i] == pytest.approx(best, rel=1e-10)
+        real, free, best, certified = check_brute_force(table, o, seed, periods, (("paper", 0.0), (0.05, 0.05)))
+        assert real.links_up is not None
         # free, a request is never worth a link that is down: the schedule applies what it asks for
         assert free.topologies == free.schedule
         assert all(m & ~up == 0 for m, up in zip(free.schedule, real.links_up))
+        _, reliable, _ = brute_force(table, real.x0, real.xhat0, periods, real.disturbance, None)
         failures_bind |= best > reliable.min() * (1 + 1e-9)
-        for cert, budget in (("paper", 0.0), (0.05, 0.05)):
-            _, _, ok = brute_force(*args, budget, links_up=real.links_up)
-            b = hindsight_bound(table, o, seed, certificate=cert)
-            cbest = total[ok].min()
-            assert b.cost == pytest.approx(cbest, rel=1e-10), (seed, cert)
-            assert b.lower_bound <= cbest * (1 + 1e-12) and b.keeps_certificate
-            assert ok[int(np.flatnonzero((scheds == b.schedule).all(axis=1))[0])]
-            certified_differs |= cbest > best * (1 + 1e-6)
-            requests_a_down_link |= b.schedule != b.topologies
+        certified_differs |= any(cbest > best * (1 + 1e-6) for _, cbest in certified)
+        requests_a_down_link |= any(b.schedule != b.topologies for b, _ in certified)
         links_fail |= any(up != every for up in real.links_up)
     assert links_fail and failures_bind and certified_differs  # the comparisons are not vacuous
     if n_cars == 3:

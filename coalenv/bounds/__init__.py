@@ -48,6 +48,19 @@ free bounds above hold for every schedule, so they hold for the certified
 ones; the closure needs ``Λ0`` to be allowed at the node (staying is always
 allowed, so ``Λ0`` to the end is then certified).
 
+Failing links
+-------------
+With the links that are up in every period (``links_up``, `coalenv.episode.episode_realization`),
+a request ``m`` in period ``j`` applies the certified topology within ``m & links_up[j]`` and pays
+for ``m``'s links, as the env charges it. Every period then costs at least the reliable cost of
+the topology it applies, a certified topology within the links up, so the bounds above hold
+with every topology replaced by those (and are built over those only); requesting ``Λ0`` applies
+``Λ0`` whatever is up, so ``V0`` and the closure stand. Free, requesting a link that is down
+only adds its cost: the search expands the requests within the links up. A certificate compares
+``r`` of the request with ``r`` of the topology applied before it, as the shield does; among the
+allowed requests that apply the same topology, one beaten on both the link cost and the budget
+spent is dropped with proof.
+
 The search
 ----------
 Level by level (one period per level, all nodes of a level as numpy rows):
