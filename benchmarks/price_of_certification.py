@@ -23,6 +23,7 @@ import argparse
 import math
 import os
 import platform
+import re
 import shutil
 import statistics
 import sys
@@ -87,6 +88,20 @@ def main() -> None:
     train_s = time.perf_counter() - t_train
     if args.train_only:
         return
+    # each run's own training time, as `agents.train` recorded it ("... in 60.1 s ...")
+    run_s = [
+        float(re.search(r" in ([0-9.]+) s", (p / "train_time.txt").read_text()).group(1))
+        for b in budgets
+        for p in trained[b]
+    ]
+    if args.skip_train and run_s:
+        trained_how = (
+            f"the {len(run_s)} PPO runs were trained before this command (`--train-only`, two processes in "
+            f"parallel), {statistics.median(run_s):.0f} s median and {sum(run_s):.0f} s in all by their "
+            "`train_time.txt`, on a machine other jobs shared"
+        )
+    else:
+        trained_how = f"training took {train_s:.0f} s"
     names = ["lmi", "hindsight"] + [f"hindsight:{budget_label(b)}" for b in budgets]
     names += [str(p) for b in budgets for p in trained[b]]
     t0 = time.perf_counter()
@@ -110,7 +125,7 @@ def main() -> None:
         + "`",
         "",
         f"Machine: {os.cpu_count()} cores, Python {platform.python_version()}, {time.strftime('%Y-%m-%d')}; "
-        f"training took {train_s:.0f} s, evaluation (bounds included) {eval_s:.0f} s. Every row ran on the same "
+        f"{trained_how}; evaluation (bounds included) took {eval_s:.0f} s. Every row ran on the same "
         f"{doc['episodes']} held-out initial conditions. The LMI switcher's mean total cost is {lmi:.1f}; the free "
         f"bound's schedules cost {free['total']['mean']:.1f} ({rel(free['total']['mean'])}), with a proven lower "
         f"bound within {100 * max(e['gap'] for e in free['per_episode']):.3f} % on every episode.",

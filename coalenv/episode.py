@@ -145,9 +145,12 @@ def make_options(options: EnvOptions | dict | None, kwargs: dict) -> EnvOptions:
     return base
 
 
-def draw_initial_uniforms(rng: np.random.Generator, config: PlatoonConfig) -> np.ndarray:
-    """The one draw behind a random initial state: ``4N`` uniforms on [0, 1)."""
-    return rng.random(4 * config.n_cars)
+def draw_initial_uniforms(rng: np.random.Generator, config: PlatoonConfig, out: np.ndarray | None = None) -> np.ndarray:
+    """The one draw behind a random initial state: ``4N`` uniforms on [0, 1) (into ``out``, shape ``(4N,)``,
+    when given: the same numbers)."""
+    if out is None:
+        return rng.random(4 * config.n_cars)
+    return rng.random(out=out[: 4 * config.n_cars])
 
 
 @functools.lru_cache(maxsize=64)
@@ -163,7 +166,8 @@ def initial_from_uniforms(u: np.ndarray, config: PlatoonConfig, opts: EnvOptions
     n = config.n_cars
     x0 = (2.0 * u[..., : 3 * n] - 1.0) * _half_widths(n, opts.init_scale)
     xhat0 = x0.copy()
-    xhat0[..., 2::3] += opts.accel_error * np.where(u[..., 3 * n :] < 0.5, -1.0, 1.0)
+    ae = opts.accel_error
+    xhat0[..., 2::3] += np.where(u[..., 3 * n :] < 0.5, -ae, ae)
     return x0, xhat0
 
 

@@ -8,6 +8,7 @@ for it (``link_rule="both"``, default) or when either does (``"either"``).
 
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
 from typing import Any
@@ -37,6 +38,10 @@ from .validate import seed as check_seed
 
 LINK_RULES = ("both", "either")
 REWARDS = ("team", "local")
+
+
+#: Action row types that take `PlatoonParallelEnv.topology_of`'s lookup (what the clients pass).
+_ROWS = (list, tuple)
 
 
 class PlatoonParallelEnv(ParallelEnv):
@@ -128,6 +133,15 @@ class PlatoonParallelEnv(ParallelEnv):
         for k, (a, b) in enumerate(cfg.links):
             self._slots.append(((a - 1, self._own_links[a - 1].index(k)), (b - 1, self._own_links[b - 1].index(k))))
         self._slot_list = [(1 << k, sa, sb) for k, (sa, sb) in enumerate(self._slots)]
+        d = self.max_degree
+        self._request_codes = {
+            bits: sum(b << s for s, b in enumerate(bits)) for bits in itertools.product((0, 1), repeat=d)
+        }
+        self._code_shifts = [d * i for i in range(n)]
+        # all the cars' requests at once, when the table stays small (4096 entries)
+        self._mask_of_codes = None
+        if d * n <= 12:
+            self._mask_of_codes = [self._mask_of_requests(key) for key in range(1 << (d * n))]
         self.model = g.model
         self._build_observation_maps()
         const = self._const.reshape(self.n_topologies, -1)
@@ -178,6 +192,9 @@ class PlatoonParallelEnv(ParallelEnv):
         sl = lay.slices
         d = self.obs_size = lay.size
         self._scalars = lay.scalars
+        # the flat readout holds every car's observation in turn: each car's slice, and where its scalars go
+        self._agent_slices = [(a, slice(i * d, (i + 1) * d)) for i, a in enumerate(self.possible_agents)]
+        self._scalar_index = np.array([i * d + j for i in range(n) for j in range(lay.scalars.start, lay.scalars.stop)])
         m_all = self.n_topologies
         maps = np.zeros((m_all, nxi, n * d))
         const = np.zeros((m_all, n, d))
@@ -222,9 +239,12 @@ class PlatoonParallelEnv(ParallelEnv):
     def _observations(self, linear: np.ndarray, rho: float, k: int) -> dict[str, np.ndarray]:
         """Every car's observation from the readout ``ξ @ maps[mask] + const[mask]`` of the state with ``ρ``
         and step ``k``."""
-        o = linear.reshape(self._n_cars, self.obs_size)
-        o[:, self._scalars] = (rho * RHO_SCALE, math.log(rho + 1e-12) / 16.0, k / self.horizon_steps)
-        return dict(zip(self.possible_agents, o))
+        linear[self._scalar_index] = (
+            rho * RHO_SCALE,
+            math.log(rho + 1e-12) / 16.0,
+            k / self.horizon_steps,
+        ) * self._n_cars
+        return {a: linear[s] for a, s in self._agent_slices}
 
     def topology_of(self, actions: dict[str, Any]) -> int:
         """The link bitmask the cars' requests give under ``link_rule``."""
@@ -239,31 +259,42 @@ class PlatoonParallelEnv(ParallelEnv):
         if len(actions) != len(rows):
             extra = sorted(set(actions) - set(self.possible_agents), key=str)
             raise ActionError(f"actions: unknown agent(s) {extra}; agents are {self.possible_agents}")
+        # every car's request as one integer of its d bits: (0/1, ...) tuples by value
+        codes = self._request_codes
+        key = 0
+        try:
+            for shift, row in zip(self._code_shifts, rows):
+                bits = row.tolist() if type(row) is np.ndarray else row
+                code = codes.get(tuple(bits)) if type(bits) in _ROWS else None
+                if code is None:
+                    return self._topology_of_rows(rows)
+                key |= code << shift
+        except TypeError:  # a nested row: not hashable
+            return self._topology_of_rows(rows)
+        return self._mask_of_codes[key] if self._mask_of_codes is not None else self._mask_of_requests(key)
+
+    def _topology_of_rows(self, rows: list[Any]) -> int:
+        """`topology_of` for rows not given as 0/1 sequences of the right length: each is checked
+        against its space (and refused by name), then converted."""
+        for agent, row in zip(self.possible_agents, rows):
+            if not self.action_spaces[agent].contains(row):
+                raise ActionError(
+                    f"actions[{agent!r}]: expected an element of {self.action_spaces[agent]} but found {row!r}"
+                )
+        key = 0
+        for shift, row in zip(self._code_shifts, rows):
+            key |= self._request_codes[tuple(np.asarray(row).astype(int).tolist())] << shift
+        return self._mask_of_codes[key] if self._mask_of_codes is not None else self._mask_of_requests(key)
+
+    def _mask_of_requests(self, key: int) -> int:
+        """The link bitmask of the cars' request codes packed in ``key`` (car i's at bit ``d i``)."""
         d = self.max_degree
-        r = []
-        ok = True
-        for row in rows:
-            x = row.tolist() if type(row) is np.ndarray else row
-            if type(x) is not list or len(x) != d or not (x.count(0) + x.count(1) == d):
-                ok = False
-                break
-            r.append(x)
-        if not ok:
-            for agent, row in zip(self.possible_agents, rows):
-                if not self.action_spaces[agent].contains(row):
-                    raise ActionError(
-                        f"actions[{agent!r}]: expected an element of {self.action_spaces[agent]} but found {row!r}"
-                    )
-            r = [np.asarray(row).astype(int).tolist() for row in rows]
+        both = self.link_rule == "both"
         mask = 0
-        if self.link_rule == "both":
-            for bit, (ca, sa), (cb, sb) in self._slot_list:
-                if r[ca][sa] and r[cb][sb]:
-                    mask |= bit
-        else:
-            for bit, (ca, sa), (cb, sb) in self._slot_list:
-                if r[ca][sa] or r[cb][sb]:
-                    mask |= bit
+        for bit, (ca, sa), (cb, sb) in self._slot_list:
+            ra, rb = key >> (d * ca + sa) & 1, key >> (d * cb + sb) & 1
+            if (ra and rb) if both else (ra or rb):
+                mask |= bit
         return mask
 
     # ------------------------------------------------------------------ API
@@ -295,7 +326,11 @@ class PlatoonParallelEnv(ParallelEnv):
 
     def _infos(self, shared: dict[str, Any], own: list[float]) -> dict[str, dict[str, Any]]:
         """One info dict per car: the team's keys and the car's own cost."""
-        return {a: {**shared, "own_cost": c} for a, c in zip(self.agents, own)}
+        infos = {}
+        for a, c in zip(self.agents, own):
+            infos[a] = info = shared.copy()
+            info["own_cost"] = c
+        return infos
 
     def _certificate_bounds(self) -> np.ndarray:
         from .switching import SwitchingRule

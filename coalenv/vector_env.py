@@ -146,8 +146,11 @@ class PlatoonVectorEnv(VectorEnv):
             if self.options.initial == "paper":
                 draws = [sample_initial_state(self._rngs[i], cfg, self.options) for i in idx]
                 given = (np.array([d[0] for d in draws]), np.array([d[1] for d in draws]))
-            else:
-                u = np.array([draw_initial_uniforms(self._rngs[i], cfg) for i in idx])
+            else:  # each env's own draw, written in place
+                u = np.empty((idx.size, 4 * cfg.n_cars))
+                rngs = self._rngs
+                for j, i in enumerate(idx.tolist()):
+                    draw_initial_uniforms(rngs[i], cfg, u[j])
                 given = initial_from_uniforms(u, cfg, self.options)
         self.core.reset(idx, given[0], given[1])
         if self._links is not None:
@@ -200,9 +203,10 @@ class PlatoonVectorEnv(VectorEnv):
             "links_failed": self._failed.copy(),
         }
         infos: dict[str, Any] = {}
-        for key, v in values.items():
+        every = np.ones((len(values), K), dtype=bool)  # one block: each key's row is its own array
+        for (key, v), present in zip(values.items(), every):
             infos[key] = v
-            infos["_" + key] = np.ones(K, dtype=bool)
+            infos["_" + key] = present
         return infos
 
     # ----------------------------------------------------------------- API
