@@ -48,23 +48,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import kernels
 from .errors import ActionError, ConfigError
 from .gains import GainTable
-from .kernels import (
-    affine_readout,
-    affine_readout_map,
-    car_cost_matrices,
-    check_disturbance,
-    closed_form_period,
-    initial_rows,
-    period_matrices,
-    plant_steps,
-    rho_steps,
-    row_indices,
-    sort_by_topology,
-    topology_groups,
-    with_one,
-)
 from .model import observer_matrix
 from .simulation import EnvModel
 
@@ -192,11 +178,11 @@ class PlatoonCore:
         self.rho = np.zeros(K)
         self.k = np.zeros(K, dtype=np.int64)
         self.topology = np.full(K, M - 1, dtype=np.int64)
-        self.readout, self.readout_bias, self._readout_z = affine_readout_map(readout, readout_bias, M, n)
+        self.readout, self.readout_bias, self._readout_z = kernels.affine_readout_map(readout, readout_bias, M, n)
         out_w = 0 if readout is None else self.readout.shape[2]
         self._out_w = out_w
 
-        self._fused, self._fused_batch = period_matrices(m, self._readout_z)
+        self._fused, self._fused_batch = kernels.period_matrices(m, self._readout_z)
         # scalar copies for `advance_one`
         self._bound2 = self.diverge_bound**2
         self._comm = m.link_cost_period.tolist()
@@ -259,10 +245,10 @@ class PlatoonCore:
             self.topology[rows] = self.n_topologies - 1
             self.k[rows] = 0
             return
-        idx = row_indices(rows, self.num_rows)
+        idx = kernels.row_indices(rows, self.num_rows)
         r = idx.size
 
-        xi, e = initial_rows(x0, xhat0, u0, r, nx, nu)
+        xi, e = kernels.initial_rows(x0, xhat0, u0, r, nx, nu)
         norm2 = np.einsum("ki,ki->k", xi, xi)
         bad = ~(norm2 <= self._bound2)
         if np.any(bad):
@@ -312,9 +298,9 @@ class PlatoonCore:
             raise ConfigError("read: this core was built without a readout")
         if isinstance(rows, (int, np.integer)):
             return self._z[rows].dot(self._readout_z[self.topology[rows]])
-        idx = row_indices(rows, self.num_rows)
-        groups = topology_groups(*sort_by_topology(self.topology[idx], self.n_topologies))
-        return affine_readout(self._z[idx], groups, self._readout_z)
+        idx = kernels.row_indices(rows, self.num_rows)
+        groups = kernels.topology_groups(*kernels.sort_by_topology(self.topology[idx], self.n_topologies))
+        return kernels.affine_readout(self._z[idx], groups, self._readout_z)
 
     # ------------------------------------------------------------- advance
     def check_masks(self, masks: np.ndarray) -> None:
@@ -348,7 +334,7 @@ class PlatoonCore:
         they are not the applied ones (links that were asked for but failed
         still cost: ``comm = c |charged| steps``)."""
         every = rows is None
-        idx = row_indices(rows, self.num_rows)
+        idx = kernels.row_indices(rows, self.num_rows)
         r = idx.size
         masks = np.asarray(masks, dtype=np.int64)
         if masks.shape != (r,):
@@ -359,24 +345,24 @@ class PlatoonCore:
         if not 1 <= steps <= T:
             raise ConfigError(f"steps: expected an integer in [1, {T}] but found {steps!r}")
         m = self.model
-        order, spans = sort_by_topology(masks, self.n_topologies)
+        order, spans = kernels.sort_by_topology(masks, self.n_topologies)
         traj = rho_rec = car = None
         rho0 = self.rho if every else self.rho[idx]
         if disturbance is None and steps == T and self._closed_form_ok and not record:
             z0 = self._z if every else self._z[idx]
-            xi, jx, je, norm2, outputs = closed_form_period(z0, order, spans, self._fused_batch, self._out_w)
+            xi, jx, je, norm2, outputs = kernels.closed_form_period(z0, order, spans, self._fused_batch, self._out_w)
             if car_costs:
                 xi0 = z0[:, : self.n_xi]
                 car = np.empty((r, self.config.n_cars))
-                for mask, sel in topology_groups(order, spans):
+                for mask, sel in kernels.topology_groups(order, spans):
                     s_ = slice(None) if sel is None else sel
                     car[s_] = np.einsum("ki,cij,kj->kc", xi0[s_], m.gram_car[mask], xi0[s_])
             rho = m.rho_a[masks] * rho0 + m.rho_b[masks]
         else:
-            groups = topology_groups(order, spans)
+            groups = kernels.topology_groups(order, spans)
             if disturbance is not None:
-                check_disturbance(disturbance, r, steps, self.config.n_x, self.config.n_y)
-            xi, acc, traj = plant_steps(
+                kernels.check_disturbance(disturbance, r, steps, self.config.n_x, self.config.n_y)
+            xi, acc, traj = kernels.plant_steps(
                 self.xi if every else self.xi[idx],
                 groups,
                 disturbance,
@@ -393,11 +379,11 @@ class PlatoonCore:
             je = acc[:, self._nxu :].sum(axis=1)
             if car_costs:
                 car = acc @ self._owner_onehot
-            outputs = affine_readout(with_one(xi), groups, self._readout_z) if self._out_w else None
+            outputs = kernels.affine_readout(kernels.with_one(xi), groups, self._readout_z) if self._out_w else None
             if steps == T and not record:
                 rho = m.rho_a[masks] * rho0 + m.rho_b[masks]
             else:
-                rho, rho_rec = rho_steps(rho0, m.beta[masks], m.sigma[masks], steps, record)
+                rho, rho_rec = kernels.rho_steps(rho0, m.beta[masks], m.sigma[masks], steps, record)
         paid = masks if charged is None else np.broadcast_to(np.asarray(charged, dtype=np.int64), (r,))
         comm = m.link_cost_period[paid] if steps == T else m.link_cost_period[paid] * (steps / T)
         k = (self.k if every else self.k[idx]) + steps
@@ -470,7 +456,7 @@ class PlatoonCore:
     def _one_car(self) -> dict[int, np.ndarray]:
         """`advance_one`'s fused matrices with every car's own-cost Gramian (built when first asked)."""
         if self._one_car_cache is None:
-            fc = car_cost_matrices(self._fused, self.model.gram_car)
+            fc = kernels.car_cost_matrices(self._fused, self.model.gram_car)
             self._one_car_cache = {mk: fc[mk] for mk in self._one}
         return self._one_car_cache
 
