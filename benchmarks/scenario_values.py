@@ -30,6 +30,9 @@ from coalenv import scenarios  # noqa: E402
 from coalenv.bounds import hindsight_bound  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "scenario_values.md"
+#: The exact search is not run beyond this many cars: at N = 8 (longlink8, 256 topologies) 8 episodes
+#: did not finish in 15 minutes on this machine.
+BOUNDS_MAX_CARS = 6
 
 #: Values weighed against the chosen ones: (row label, scenario it varies, option overrides).
 CONSIDERED = [
@@ -67,7 +70,9 @@ def row(label: str, name: str, overrides: dict, seeds, bounds: bool) -> str:
     none, _ = episode_costs(env, FixedTopology.from_env(env, 0), seeds)
     cells = f"| {label} | {lmi:.0f} | {lmi_comm:.0f} | {full:.0f} | {none:.0f} | {100 * (lmi / none - 1):+.1f} % |"
     said = f"{label}: lmi {lmi:.0f} (comm {lmi_comm:.0f}), all links {full:.0f}, no links {none:.0f}"
-    if bounds:
+    if bounds and env.unwrapped.config.n_cars > BOUNDS_MAX_CARS:
+        cells += " n/a | n/a | n/a | not run |"
+    elif bounds:
         t0 = time.perf_counter()
         table = env.unwrapped.gain_table
         found = [hindsight_bound(table, env.unwrapped.options, seed) for seed in seeds]
@@ -103,7 +108,8 @@ def main() -> None:
         + (
             " Free bound: the mean cost of each episode's cheapest schedule in hindsight "
             "(`coalenv.bounds.hindsight_bound`), its distance to the LMI switcher, the largest gap "
-            "between schedule and proven lower bound, and the time the bounds of the row took."
+            "between schedule and proven lower bound, and the time the bounds of the row took; not run "
+            f"beyond N = {BOUNDS_MAX_CARS} (at N = 8, 8 episodes of the exact search did not finish in 15 min)."
             if bounds
             else ""
         ),
