@@ -14,11 +14,11 @@ from functools import lru_cache
 
 import numpy as np
 
-from .closedloop import PeriodJump, closed_loop_matrix, cost_weights, masked_plant
+from .closedloop import PeriodStack, closed_loops, cost_weights
 from .config import PlatoonConfig
 from .gains import GainTable
-from .model import continuous_matrices, plant
-from .topology import coalitions, masks, n_links_on, n_topologies
+from .model import continuous_matrices
+from .topology import coalitions, n_links_on, n_topologies
 
 
 def leader_input_column(config: PlatoonConfig) -> np.ndarray:
@@ -74,42 +74,39 @@ class EnvModel:
     @classmethod
     def build(cls, table: GainTable) -> EnvModel:
         cfg = table.config
-        p = plant(cfg)
         m_all = n_topologies(cfg)
-        nx, nu, ny, n = cfg.n_x, cfg.n_u, cfg.n_y, cfg.n_cars
-        nxi = 2 * nx + nu
+        nx, ny, n = cfg.n_x, cfg.n_y, cfg.n_cars
         wx, we = cost_weights(cfg)
         T = cfg.period_steps
-        valid = np.zeros(m_all, dtype=bool)
-        amat = np.zeros((m_all, nxi, nxi))
-        phi_t = np.zeros((m_all, nxi, nxi))
-        gram = np.zeros((m_all, 2, nxi, nxi))
-        gram_car = np.zeros((m_all, n, nxi, nxi))
-        rho_a = np.ones(m_all)
-        rho_b = np.zeros(m_all)
-        beta = np.ones(m_all)
-        sigma = np.zeros(m_all)
-        gains_l = np.zeros((m_all, nx, ny))
         owner = np.concatenate([np.repeat(np.arange(n), 3), np.arange(n), np.repeat(np.arange(n), 3)])
         w_all = wx + we
-        for mask, g in table.items():
-            mk = masks(mask, cfg)
-            a_l, b_l = masked_plant(p, mk["A"], mk["B"])
-            a = closed_loop_matrix(p, a_l, b_l, g.Kx, g.Ku, g.L)
-            jump = PeriodJump.build(a, T, wx, we)
-            valid[mask] = True
-            amat[mask] = a
-            phi_t[mask] = jump.Phi.T
-            gram[mask, 0] = jump.Gx
-            gram[mask, 1] = jump.Ge
-            gram_car[mask] = car_gramians(a, T, w_all, owner, n)
-            # ρ_T = a ρ + b: a = β^T, b = rho_after(0) (the loop keeps the per-step rounding)
-            r_a, r_b = 1.0, 0.0
-            for _ in range(T):
-                r_a, r_b = g.beta * r_a, g.beta * r_b + g.sigma
-            rho_a[mask], rho_b[mask] = r_a, r_b
-            beta[mask], sigma[mask] = g.beta, g.sigma
-            gains_l[mask] = g.L
+        # every certified topology at once: the loop runs over the period's plant steps
+        mk, a = closed_loops(table)
+        s = PeriodStack.build(a, T, wx, we, car_weights=w_all, owner=owner, n_cars=n)
+        valid = np.zeros(m_all, dtype=bool)
+        valid[mk] = True
+        every = np.array_equal(mk, np.arange(m_all))
+
+        def by_mask(x: np.ndarray, fill: float = 0.0) -> np.ndarray:  # per certified topology -> per mask
+            if every:
+                return x
+            out = np.full((m_all, *x.shape[1:]), fill)
+            out[mk] = x
+            return out
+
+        gains = [g for _, g in table.items()]
+        amat = by_mask(a)
+        phi_t = by_mask(np.ascontiguousarray(s.Phi.transpose(0, 2, 1)))
+        gram = by_mask(np.stack([s.Gx, s.Ge], axis=1))
+        gram_car = by_mask(s.Gcar)
+        gains_l = by_mask(np.array([g.L for g in gains], dtype=float).reshape(len(gains), nx, ny))
+        beta = by_mask(np.array([g.beta for g in gains], dtype=float), 1.0)
+        sigma = by_mask(np.array([g.sigma for g in gains], dtype=float))
+        # ρ_T = a ρ + b: a = β^T, b = rho_after(0) (the loop keeps the per-step rounding)
+        rho_a = np.ones(m_all)
+        rho_b = np.zeros(m_all)
+        for _ in range(T):
+            rho_a, rho_b = beta * rho_a, beta * rho_b + sigma
         n_on = np.array([n_links_on(m) for m in range(m_all)])
         groups = [tuple(coalitions(m, cfg)) for m in range(m_all)]
         labels = np.zeros((m_all, n), dtype=np.int64)
@@ -148,21 +145,11 @@ class EnvModel:
 def car_gramians(amat: np.ndarray, steps: int, weights: np.ndarray, owner: np.ndarray, n_cars: int) -> np.ndarray:
     """Every car's own-cost Gramian over ``steps`` plant steps, ``(N, nξ, nξ)``:
     ``Σ_{j<T} ξ_jᵀ diag(w_c) ξ_j = ξ_0ᵀ G_c ξ_0`` with ``w_c`` the stage weights of the
-    variables car ``c`` owns. One pass over the powers ``𝔸^j``: each car reads only its own
-    rows of them (the other rows carry zero weight)."""
-    n = amat.shape[0]
-    powers = np.empty((steps, n, n))
-    m = np.eye(n)
-    for j in range(steps):
-        powers[j] = m
-        m = amat @ m
-    out = np.empty((n_cars, n, n))
-    for car in range(n_cars):
-        rows = np.flatnonzero(owner == car)
-        y = powers[:, rows, :].reshape(-1, n)  # (T |rows|, nξ)
-        g = y.T @ (np.tile(weights[rows], steps)[:, None] * y)
-        out[car] = 0.5 * (g + g.T)
-    return out
+    variables car ``c`` owns (`coalenv.closedloop.PeriodStack` of the one topology)."""
+    zero = np.zeros(amat.shape[0])
+    s = PeriodStack.build(np.asarray(amat, dtype=float)[None], steps, zero, zero, weights, owner, n_cars)
+    assert s.Gcar is not None
+    return s.Gcar[0]
 
 
 class _TableKey:
