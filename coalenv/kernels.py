@@ -57,24 +57,20 @@ def period_matrices(model, readout_z: np.ndarray | None) -> tuple[np.ndarray, np
     """
     m = model
     M, n = len(m.valid), m.n_xi
-    # the period as a map of z: z_T = z0 @ phi_z, the constant kept
-    phi_z = np.zeros((M, n + 1, n + 1))
-    phi_z[:, :n, :n] = m.phi_t
+    w = n + 1
+    e = 0 if readout_z is None else readout_z.shape[2]
+    one = np.zeros((M, w, 4 * w + e))  # every block written in place, the rest left zero
+    batch = np.zeros((M, w, 3 * n + e))
+    one[:, :n, :n] = batch[:, :n, n : 2 * n] = m.gram[:, 0]
+    one[:, :n, w : w + n] = batch[:, :n, 2 * n : 3 * n] = m.gram[:, 1]
+    np.einsum("mij,mkj->mik", m.phi_t, m.phi_t, out=one[:, :n, 2 * w : 2 * w + n])  # ΦᵀΦ
+    phi_z = one[:, :, 3 * w : 4 * w]  # the period as a map of z: z_T = z0 @ phi_z, the constant kept
+    phi_z[:, :n, :n] = batch[:, :n, :n] = m.phi_t
     phi_z[:, n, n] = 1.0
-
-    def pad(a: np.ndarray, cols: int) -> np.ndarray:  # (M, n, c) -> (M, n + 1, cols), zeros after
-        out = np.zeros((M, n + 1, cols))
-        out[:, :n, : a.shape[2]] = a
-        return out
-
-    phi_phi = np.einsum("mij,mkj->mik", m.phi_t, m.phi_t)
-    one = [pad(m.gram[:, 0], n + 1), pad(m.gram[:, 1], n + 1), pad(phi_phi, n + 1), phi_z]
-    batch = [pad(m.phi_t, n), pad(m.gram[:, 0], n), pad(m.gram[:, 1], n)]
     if readout_z is not None:
-        after = phi_z @ readout_z
-        one.append(after)
-        batch.append(after)
-    return np.ascontiguousarray(np.concatenate(one, axis=2)), np.ascontiguousarray(np.concatenate(batch, axis=2))
+        np.matmul(phi_z, readout_z, out=one[:, :, 4 * w :])
+        batch[:, :, 3 * n :] = one[:, :, 4 * w :]
+    return one, batch
 
 
 def car_cost_matrices(one: np.ndarray, gram_car: np.ndarray) -> np.ndarray:
