@@ -98,7 +98,7 @@ class PeriodJump:
         return self.Phi @ xi, float(xi @ self.Gx @ xi), float(xi @ self.Ge @ xi)
 
 
-POWERS_BYTES = 32 * 2**20
+POWERS_BYTES = 8 * 2**20
 """`PeriodStack.build` keeps the ``T`` powers of at most this many bytes of topologies at once."""
 
 
@@ -106,15 +106,26 @@ POWERS_BYTES = 32 * 2**20
 class PeriodStack:
     """`PeriodJump` of ``M`` topologies at once, and optionally every car's own-cost Gramian.
 
-    ``Phi``, ``Gx``, ``Ge`` have shape ``(M, n, n)``; ``Gcar`` is ``(M, N, n, n)`` with
+    ``Phi`` has shape ``(M, n, n)``; ``gramians`` ``(M, 2 + N, n, n)`` holds ``Gx``, ``Ge`` and
+    the car Gramians ``Gcar`` ``(M, N, n, n)`` (N = 0 when no owners were given), with
     ``Σ_{j<T} ξ_jᵀ diag(w_c) ξ_j = ξ_0ᵀ Gcar[:, c] ξ_0``, ``w_c`` the car weights on the
-    variables car ``c`` owns, or None when no owners were given.
+    variables car ``c`` owns.
     """
 
     Phi: np.ndarray
-    Gx: np.ndarray
-    Ge: np.ndarray
-    Gcar: np.ndarray | None
+    gramians: np.ndarray
+
+    @property
+    def Gx(self) -> np.ndarray:
+        return self.gramians[:, 0]
+
+    @property
+    def Ge(self) -> np.ndarray:
+        return self.gramians[:, 1]
+
+    @property
+    def Gcar(self) -> np.ndarray:
+        return self.gramians[:, 2:]
 
     @classmethod
     def build(
@@ -129,62 +140,82 @@ class PeriodStack:
     ) -> PeriodStack:
         """One pass over the powers ``𝔸^j`` (``j < steps``) of the stack ``amat`` ``(M, n, n)``.
 
-        The loop runs over the plant steps, each a batched product over the topologies
-        (in groups of `POWERS_BYTES` of powers when the car Gramians need them all kept).
-        Every product is the one the single-topology loop makes, in the same order:
-        ``Gx += (𝔸^j)ᵀ diag(wx) 𝔸^j`` step by step over the rows ``wx`` weighs (a row of
-        zero weight adds only exact zeros), and each car's Gramian as one product
-        ``Yᵀ diag(w) Y`` of its rows of all the powers stacked, ``Y`` of shape ``(T |rows|, n)``.
+        The loop runs over the plant steps, one batched product ``𝔸^{j+1} = 𝔸 𝔸^j`` over the
+        topologies each (in groups of `POWERS_BYTES` of powers), so ``Phi`` is the product the
+        single-topology loop makes. Every Gramian is a sum of ``w Σ_j (𝔸^j)_Rᵀ (𝔸^j)_R`` over
+        groups ``R`` of the rows of ξ that carry the same weights (in ``wx``, ``we`` and, with
+        owners, ``car_weights`` and the owner): one symmetric product of the group's rows of all
+        the powers stacked, ``(T |R|, n)``, serves ``Gx``, ``Ge`` and its car's Gramian alike.
         """
         amat = np.asarray(amat, dtype=float)
         M, n, _ = amat.shape
+        n_cars = 0 if owner is None else n_cars
         phi = np.empty((M, n, n))
-        gram = [np.zeros((M, n, n)), np.zeros((M, n, n))]
-        gcar = None if owner is None else np.empty((M, n_cars, n, n))
+        gramians = np.zeros((M, 2 + n_cars, n, n))
         if steps == 0 or M == 0:
             phi[:] = np.eye(n)
-            if gcar is not None:
-                gcar[:] = 0.0
-            return cls(Phi=phi, Gx=gram[0], Ge=gram[1], Gcar=gcar)
-        keep = steps if gcar is not None else min(steps, 2)  # all the powers for the car Gramians, else two
-        chunk = max(1, min(M, POWERS_BYTES // (keep * n * n * 8)))
-        powers = np.empty((chunk, keep, n, n))
-        weighted = []  # (Gramian, its weights on the rows, those rows) of each nonzero weight
-        for g, w in zip(gram, (wx, we)):
-            nz = np.flatnonzero(w)
-            if nz.size:
-                rows = slice(int(nz[0]), int(nz[-1]) + 1)
-                weighted.append((g, np.asarray(w[rows], dtype=float)[:, None], rows))
-        wbuf = np.empty((chunk, n, n))
-        prod = np.empty((chunk, n, n))
+            return cls(Phi=phi, gramians=gramians)
+        groups, weights = _weight_groups(wx, we, car_weights, owner, n_cars)
+        per_step = n * n * 8  # bytes of one power
+        chunk = max(1, min(M, POWERS_BYTES // (steps * per_step)))  # topologies at once
+        block = max(1, min(steps, POWERS_BYTES // (chunk * per_step)))  # and their powers kept at once
+        # the powers with the row outermost: row r of 𝔸^j is powers[:, r, j], so that the rows R
+        # of a block of powers are one matrix (|R| block, n) and 𝔸^j one of row stride block n
+        powers = np.empty((chunk, n, block, n))
+        sym = np.empty((chunk, len(groups), n, n))  # Σ_j (𝔸^j)_Rᵀ (𝔸^j)_R of every group R
+        part = np.empty((chunk, n, n))
         for start in range(0, M, chunk):
             stop = min(M, start + chunk)
             c = stop - start
             a, p = amat[start:stop], powers[:c]
-            p[:, 0] = np.eye(n)
-            for j in range(steps):
-                cur = p[:, j % keep]
-                for g, w, rows in weighted:
-                    part = cur[:, rows]
-                    wp = np.multiply(w, part, out=wbuf[:c, : part.shape[1]])
-                    g[start:stop] += np.matmul(part.transpose(0, 2, 1), wp, out=prod[:c])
-                np.matmul(a, cur, out=phi[start:stop] if j + 1 == steps else p[:, (j + 1) % keep])
-            if gcar is not None:
-                _car_gramians(p, steps, car_weights, owner, gcar[start:stop])
-        for g in gram:
-            g[:] = 0.5 * (g + g.transpose(0, 2, 1))
-        return cls(Phi=phi, Gx=gram[0], Ge=gram[1], Gcar=gcar)
+            p[:, :, 0] = np.eye(n)
+            for b0 in range(0, steps, block):
+                b = min(block, steps - b0)
+                for j in range(1, b):
+                    np.matmul(a, p[:, :, j - 1], out=p[:, :, j])
+                for i, rows in enumerate(groups):
+                    y = p[:, rows, :b].reshape(c, -1, n)  # (c, |R| b, n)
+                    # symmetric: y's own product; the first block's written, the later ones added
+                    np.matmul(y.transpose(0, 2, 1), y, out=sym[:c, i] if b0 == 0 else part[:c])
+                    if b0:
+                        sym[:c, i] += part[:c]
+                last = b0 + b == steps  # the next block's first power, or 𝔸^T
+                np.matmul(a, p[:, :, b - 1], out=phi[start:stop] if last else p[:, :, 0])
+            # every Gramian as its weighted sum of the groups' products, made symmetric again
+            # (the product rounds the two triangles apart)
+            g = gramians[start:stop]
+            np.matmul(weights, sym[:c].reshape(c, len(groups), n * n), out=g.reshape(c, -1, n * n))
+            g[:] = 0.5 * (g + g.transpose(0, 1, 3, 2))
+        return cls(Phi=phi, gramians=gramians)
 
 
-def _car_gramians(powers: np.ndarray, steps: int, weights: np.ndarray, owner: np.ndarray, out: np.ndarray) -> None:
-    """``out[:, c] = Σ_{j<T} (𝔸^j)ᵀ diag(w_c) 𝔸^j`` from ``powers (M, T, n, n)``: each car reads
-    only its own rows of the powers (the other rows carry zero weight)."""
-    m, _, n, _ = powers.shape
-    for car in range(out.shape[1]):
-        rows = np.flatnonzero(owner == car)
-        y = powers[:, :, rows, :].reshape(m, -1, n)  # (M, T |rows|, n)
-        g = np.matmul(y.transpose(0, 2, 1), np.tile(weights[rows], steps)[:, None] * y)
-        out[:, car] = 0.5 * (g + g.transpose(0, 2, 1))
+def _weight_groups(wx, we, car_weights, owner, n_cars: int) -> tuple[list[slice], np.ndarray]:
+    """The runs of rows of ξ that share their weights and owner, and each Gramian's weight on each.
+
+    Returns ``(groups, weights)``: every group a slice of consecutive rows with equal ``wx``,
+    ``we``, car weight and owner, rows of zero weight left out; ``weights`` of shape
+    ``(2 + N, groups)`` holds the ``wx``, ``we`` and car weights (row ``2 + c`` for car ``c``;
+    N = 0 without owners) of each group. The groups do not depend on which Gramians are asked
+    for, so a car's Gramian comes out the same with or without ``wx`` and ``we`` (N >= 2).
+    """
+    n = len(wx)
+    cw = np.zeros(n) if car_weights is None else np.asarray(car_weights, dtype=float)
+    own = np.full(n, -1) if owner is None else np.asarray(owner)
+    runs: list[tuple[tuple[float, float, float, int], int, int]] = []  # (key, first row, stop)
+    for r in range(n):
+        key = (float(wx[r]), float(we[r]), float(cw[r]) if own[r] >= 0 else 0.0, int(own[r]))
+        if key[:3] == (0.0, 0.0, 0.0):
+            continue
+        if runs and runs[-1][0] == key and runs[-1][2] == r:
+            runs[-1] = (key, runs[-1][1], r + 1)
+        else:
+            runs.append((key, r, r + 1))
+    weights = np.zeros((2 + n_cars, len(runs)))
+    for i, ((w_x, w_e, w_car, car), _, _) in enumerate(runs):
+        weights[0, i], weights[1, i] = w_x, w_e
+        if car >= 0:
+            weights[2 + car, i] = w_car
+    return [slice(first, stop) for _, first, stop in runs], weights
 
 
 def closed_loops(table) -> tuple[np.ndarray, np.ndarray]:

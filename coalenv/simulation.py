@@ -97,7 +97,7 @@ class EnvModel:
         gains = [g for _, g in table.items()]
         amat = by_mask(a)
         phi_t = by_mask(np.ascontiguousarray(s.Phi.transpose(0, 2, 1)))
-        gram = by_mask(np.stack([s.Gx, s.Ge], axis=1))
+        gram = by_mask(s.gramians[:, :2])  # views of one array when every topology is certified
         gram_car = by_mask(s.Gcar)
         gains_l = by_mask(np.array([g.L for g in gains], dtype=float).reshape(len(gains), nx, ny))
         beta = by_mask(np.array([g.beta for g in gains], dtype=float), 1.0)
@@ -147,9 +147,7 @@ def car_gramians(amat: np.ndarray, steps: int, weights: np.ndarray, owner: np.nd
     ``Σ_{j<T} ξ_jᵀ diag(w_c) ξ_j = ξ_0ᵀ G_c ξ_0`` with ``w_c`` the stage weights of the
     variables car ``c`` owns (`coalenv.closedloop.PeriodStack` of the one topology)."""
     zero = np.zeros(amat.shape[0])
-    s = PeriodStack.build(np.asarray(amat, dtype=float)[None], steps, zero, zero, weights, owner, n_cars)
-    assert s.Gcar is not None
-    return s.Gcar[0]
+    return PeriodStack.build(np.asarray(amat, dtype=float)[None], steps, zero, zero, weights, owner, n_cars).Gcar[0]
 
 
 class _TableKey:

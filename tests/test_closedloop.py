@@ -111,3 +111,78 @@ def test_car_gramians_are_each_cars_period_gramian_and_add_up_to_the_whole():
         whole = model.gram[mask, 0] + model.gram[mask, 1]
         np.testing.assert_allclose(got.sum(axis=0), whole, rtol=1e-10, atol=1e-10 * np.abs(whole).max())
         np.testing.assert_array_equal(model.gram_car[mask], got)
+
+
+def _per_topology_model(table):
+    """Every array of `EnvModel.build` recomputed one topology at a time, from the paper's equations."""
+    from coalenv.topology import masks as topology_masks
+
+    cfg = table.config
+    p = plant(cfg)
+    nx, nu, n_cars, steps = cfg.n_x, cfg.n_u, cfg.n_cars, cfg.period_steps
+    n = 2 * nx + nu
+    owner = np.concatenate([np.repeat(np.arange(n_cars), 3), np.arange(n_cars), np.repeat(np.arange(n_cars), 3)])
+    wx = np.concatenate([np.full(nx, cfg.q_x), np.full(nu, cfg.r), np.zeros(nx)])
+    we = np.concatenate([np.zeros(nx + nu), np.full(nx, cfg.q_e)])
+    m_all = 1 << cfg.n_links
+    ref = {
+        "valid": np.zeros(m_all, dtype=bool),
+        "amat": np.zeros((m_all, n, n)),
+        "phi_t": np.zeros((m_all, n, n)),
+        "gram": np.zeros((m_all, 2, n, n)),
+        "gram_car": np.zeros((m_all, n_cars, n, n)),
+        "rho_a": np.ones(m_all),
+        "rho_b": np.zeros(m_all),
+        "gains_l": np.zeros((m_all, nx, cfg.n_y)),
+    }
+    for mask, g in table.items():
+        mk = topology_masks(mask, cfg)
+        a_l, b_l = np.where(mk["A"], p.A, 0.0), np.where(mk["B"], p.B, 0.0)
+        amat = np.block(
+            [
+                [p.A, p.B, np.zeros((nx, nx))],
+                [g.Kx, g.Ku, g.Kx],
+                [a_l - p.A, b_l - p.B, a_l - g.L @ p.C],
+            ]
+        )
+        power = np.eye(n)
+        for _ in range(steps):
+            ref["gram"][mask, 0] += power.T @ np.diag(wx) @ power
+            ref["gram"][mask, 1] += power.T @ np.diag(we) @ power
+            for car in range(n_cars):
+                ref["gram_car"][mask, car] += power.T @ np.diag(np.where(owner == car, wx + we, 0.0)) @ power
+            power = amat @ power
+        ref["valid"][mask] = True
+        ref["amat"][mask], ref["phi_t"][mask], ref["gains_l"][mask] = amat, power.T, g.L
+        ref["rho_a"][mask], ref["rho_b"][mask] = g.beta**steps, rho_after(0.0, g.beta, g.sigma, steps)
+    return ref
+
+
+@pytest.mark.parametrize("dropped", [(), (0, 5)])
+@pytest.mark.parametrize("budget", [None, 3])
+def test_the_batched_env_model_equals_a_loop_over_topologies(paper_table, monkeypatch, dropped, budget):
+    """`EnvModel.build` (every topology at once) against the plain loop above, to 1e-12 of each
+    array's largest entry; ``budget`` (in powers) forces one topology at a time and 3 powers kept."""
+    import dataclasses
+
+    from coalenv import closedloop
+    from coalenv.simulation import EnvModel
+
+    table = paper_table
+    if dropped:
+        gains = {m: g for m, g in table.gains.items() if m not in dropped}
+        table = dataclasses.replace(table, gains=gains, dropped={m: "test" for m in dropped})
+    if budget is not None:
+        n = 7 * table.config.n_cars
+        monkeypatch.setattr(closedloop, "POWERS_BYTES", budget * n * n * 8)
+    model = EnvModel.build(table)
+    ref = _per_topology_model(table)
+    np.testing.assert_array_equal(model.valid, ref["valid"])
+    for name in ("amat", "phi_t", "gram", "gram_car", "rho_a", "rho_b", "gains_l"):
+        got, want = getattr(model, name), ref[name]
+        assert got.shape == want.shape, name
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max(), err_msg=name)
+    # the period's jump is the single-topology loop's own product, and the Gramians are symmetric
+    np.testing.assert_array_equal(model.phi_t, ref["phi_t"])
+    np.testing.assert_array_equal(model.gram, model.gram.transpose(0, 1, 3, 2))
+    np.testing.assert_array_equal(model.gram_car, model.gram_car.transpose(0, 1, 3, 2))
