@@ -14,6 +14,10 @@ eq. (ControlledSys) prints ``A_Λ + L_Λ C``).  The stage cost is
 observer and controller step by step as the cars would, and
 `PeriodJump` jumps a whole switching period in closed form with the
 precomputed ``𝔸^T`` and cost Gramians.  Tests check that they agree.
+`PeriodStack` builds the jumps of many topologies at once (the env's
+model of a table, `coalenv.simulation.EnvModel`), with every car's own
+Gramian from the same powers; docs/choices.md ("Building the env model")
+says how and what it rounds differently.
 """
 
 from __future__ import annotations
@@ -141,11 +145,12 @@ class PeriodStack:
         """One pass over the powers ``𝔸^j`` (``j < steps``) of the stack ``amat`` ``(M, n, n)``.
 
         The loop runs over the plant steps, one batched product ``𝔸^{j+1} = 𝔸 𝔸^j`` over the
-        topologies each (in groups of `POWERS_BYTES` of powers), so ``Phi`` is the product the
-        single-topology loop makes. Every Gramian is a sum of ``w Σ_j (𝔸^j)_Rᵀ (𝔸^j)_R`` over
-        groups ``R`` of the rows of ξ that carry the same weights (in ``wx``, ``we`` and, with
-        owners, ``car_weights`` and the owner): one symmetric product of the group's rows of all
-        the powers stacked, ``(T |R|, n)``, serves ``Gx``, ``Ge`` and its car's Gramian alike.
+        topologies each (at most `POWERS_BYTES` of powers kept: a group of topologies, or blocks
+        of the steps of one), so ``Phi`` is the product the single-topology loop makes.
+        Every Gramian is a sum of ``w Σ_j (𝔸^j)_Rᵀ (𝔸^j)_R`` over runs ``R`` of rows of ξ that
+        carry the same weights (in ``wx``, ``we`` and, with owners, ``car_weights`` and the
+        owner): one symmetric product of the run's rows of all the powers stacked,
+        ``(T |R|, n)``, serves ``Gx``, ``Ge`` and its car's Gramian alike.
         """
         amat = np.asarray(amat, dtype=float)
         M, n, _ = amat.shape
