@@ -4,13 +4,14 @@ Usage: python benchmarks/make_speed.py [--repeats 3] [--scenarios paper chain6 l
 
 Each measurement is one fresh Python process that imports gymnasium and coalenv (not timed) and
 then times ``gym.make(scenario.gym_id)``: loading the gain table, building the env model of every
-topology (`coalenv.simulation.EnvModel`) and the simulation core. The table gives the median wall
-time and the median CPU time (user + system) of the process over the repeats: on a shared machine
-the wall time also counts the waits for a core. With ``--baseline REV`` (repeatable) the same runs
-on that commit (checked out with ``git worktree`` into a temporary folder), interleaved with this
-tree's, and the table gives the ratio. Every tree runs once untimed first (so that imports read
-compiled bytecode in every tree alike). BLAS runs on one thread. Target: the 8-car scenario
-(``longlink8``, 256 topologies) well under 1 s. Writes benchmarks/results/make_speed.md.
+topology (`coalenv.simulation.EnvModel`) and the simulation core. The table gives the median and
+the fastest wall time and the median CPU time (user + system) of the process over the repeats: on
+a shared machine the wall time also counts the waits for a core. With ``--baseline REV``
+(repeatable) the same runs on that commit (checked out with ``git worktree`` into a temporary
+folder), interleaved with this tree's, and the table gives the ratio. Every tree runs once
+untimed first (so that imports read compiled bytecode in every tree alike). BLAS runs on one
+thread. Target: the 8-car scenario (``longlink8``, 256 topologies) well under 1 s. Writes
+benchmarks/results/make_speed.md.
 """
 
 from __future__ import annotations
@@ -103,10 +104,13 @@ def main() -> None:
                 pairs = zip(runs[s, "now"], runs[s, name])
                 ratio = f"{statistics.median(b['wall'] / a['wall'] for a, b in pairs):.1f}x"
             target = "< 1 s" if s == "longlink8" and name == "now" else ""
-            rows.append((s, name, f"{med(s, name, 'wall'):.3f} s", f"{med(s, name, 'cpu'):.3f} s", ratio, target))
-    head = ("scenario", "tree", "gym.make wall", "CPU (user + sys)", "tree / now", "target")
+            fastest = f"{min(r['wall'] for r in runs[s, name]):.3f} s"
+            rows.append(
+                (s, name, f"{med(s, name, 'wall'):.3f} s", fastest, f"{med(s, name, 'cpu'):.3f} s", ratio, target)
+            )
+    head = ("scenario", "tree", "gym.make wall", "fastest", "CPU (user + sys)", "tree / now", "target")
     for r in (head, *rows):
-        print(f"{r[0]:<10} {r[1]:<10} {r[2]:>14} {r[3]:>17} {r[4]:>12}   {r[5]}")
+        print(f"{r[0]:<10} {r[1]:<10} {r[2]:>14} {r[3]:>9} {r[4]:>17} {r[5]:>11}   {r[6]}")
     import gymnasium as gym
     import numpy as np
 
@@ -127,8 +131,8 @@ def main() -> None:
         + (f"; the baseline trees are commits {', '.join(args.baseline)}" if args.baseline else "")
         + f". Load average (1 min) before / after: {load_before:.2f} / {load_after:.2f}.",
         "",
-        "| scenario | tree | gym.make wall | CPU (user + sys) | tree / now (wall) | target |",
-        "|---|---|---|---|---|---|",
+        "| scenario | tree | gym.make wall | fastest wall | CPU (user + sys) | tree / now (wall) | target |",
+        "|---|---|---|---|---|---|---|",
     ]
     lines += [f"| {' | '.join(r)} |" for r in rows]
     sys.path.insert(0, str(ROOT))  # this tree's coalenv (the measured trees run in their own processes)
