@@ -6,8 +6,14 @@ import argparse
 import sys
 
 from coalenv import cli as core_cli
+from coalenv.scenarios import names as scenario_names
 
 from .common import ALGOS, ENV_IDS
+
+SCENARIO_HELP = (
+    f"a scenario ({', '.join(scenario_names())}): its platoon and env options, which --config updates "
+    "(default: the config's scenario, else paper)"
+)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -15,12 +21,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from coalenv.atomic import check_output_file, write_json
 
-    from .common import check_name
+    from .common import check_env_id, check_name, check_scenario
     from .train import train
 
     check_name("algorithm", args.algo, ALGOS)
     if args.env_id is not None:
-        check_name("env", args.env_id, ENV_IDS)
+        check_env_id(args.env_id)
+    if getattr(args, "scenario", None) is not None:
+        check_scenario(args.scenario)
     if args.json:
         check_output_file(args.json, ".json", "--json")  # before training, not after
     # the options are named after train()'s parameters; an option not given keeps train()'s default
@@ -55,7 +63,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from .common import RunConfig
     from .evaluate import check_outputs, evaluate, markdown_table, write_outputs
 
-    run = RunConfig.from_file(args.config)
+    run = RunConfig.from_file(args.config, scenario=args.scenario)
     names = [n.strip() for n in args.policies.split(",") if n.strip()]
     check_outputs(args.json, args.plots)  # before the episodes, not after
     doc = evaluate(names, run, episodes=args.episodes, seed=args.seed)
@@ -66,9 +74,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    from coalenv.errors import SweepError
+
     from .sweep import run_sweep
 
-    res = run_sweep(args.spec, args.out, address=args.address, workers=args.workers, resume=args.resume)
+    if (args.spec is None) == (args.spec_path is None):
+        raise SweepError("sweep: give the spec once, as SPEC or as --spec SPEC")
+    spec = args.spec or args.spec_path
+    res = run_sweep(spec, args.out, address=args.address, workers=args.workers, resume=args.resume, quick=args.quick)
     return 1 if res.failed else 0
 
 
@@ -80,8 +93,10 @@ def add_agent_commands(sub: argparse._SubParsersAction) -> None:
         "--env",
         dest="env_id",
         metavar="ENV",
-        help=f"one of {', '.join(ENV_IDS)} (default: the config's env_id, else Platoon-v0)",
+        help=f"one of {', '.join(ENV_IDS)}, or a scenario's id (coalenv/Platoon-<Tag>-v0, coalenv/PlatoonMA-<Tag>-v1; "
+        "default: the config's env_id, else Platoon-v0)",
     )
+    t.add_argument("--scenario", default=keep, help=SCENARIO_HELP)
     t.add_argument(
         "--config", default=keep, help="run config .yml/.json: {platoon: PlatoonConfig fields, env: EnvOptions fields}"
     )
@@ -115,6 +130,7 @@ def add_agent_commands(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=0, help="selects the held-out set (never used in training)")
     e.add_argument("--config", help="run config .yml/.json (platoon and env options)")
+    e.add_argument("--scenario", help=SCENARIO_HELP)
     e.add_argument("--json", help="write JSON to this .json, and the CSV and markdown table beside it (.csv, .md)")
     e.add_argument("--plots", help="write the plots to this folder")
     e.set_defaults(func=cmd_evaluate)
@@ -178,8 +194,10 @@ def add_bench_command(sub: argparse._SubParsersAction) -> None:
     b.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("sweep", help="a grid or random search of train-plus-evaluate trials on Ray (Ray extra)")
-    s.add_argument("--spec", required=True, help="sweep spec .yml/.json: trial defaults, grid, search (see README)")
-    s.add_argument("--out", help="sweep folder (default sweeps/NAME): trials/ID/..., results.csv/.md, plots/")
+    s.add_argument("spec_path", nargs="?", metavar="SPEC", help="sweep spec .yml/.json (or --spec SPEC)")
+    s.add_argument("--spec", help="sweep spec .yml/.json: trial defaults, variants, grid, search (see README)")
+    s.add_argument("--quick", action="store_true", help="merge the spec's quick section over it: a smaller run")
+    s.add_argument("--out", help="sweep folder (default sweeps/NAME, NAME-quick with --quick): trials/ID/, results.md")
     s.add_argument("--address", help="join this Ray cluster (HOST:PORT, ray://HOST:PORT or auto); default: start one")
     s.add_argument("--workers", type=int, help="CPUs of the local Ray instance (default: all; not with --address)")
     s.add_argument("--resume", action="store_true", help="continue in --out: skip the trials that finished")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +22,11 @@ MULTI_AGENT_ID = "coalenv/PlatoonMA-v1"
 ENV_IDS = ("coalenv/Platoon-v0", "coalenv/PlatoonShielded-v0", MULTI_AGENT_ID)
 HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
 #: Keys of a run config file.
-RUN_KEYS = ("env_id", "platoon", "env", "shield_budget")
+RUN_KEYS = ("env_id", "scenario", "platoon", "env", "shield_budget")
 SHIELDED_ID = "coalenv/PlatoonShielded-v0"
+SINGLE_AGENT_ID = "coalenv/Platoon-v0"
+#: The scenario of a run that names none (`coalenv.scenarios`).
+DEFAULT_SCENARIO = "paper"
 
 #: Tags of the random streams behind the validation and held-out initial states. Training
 #: seeds its envs with plain integers (SeedSequence(seed)); these streams are
@@ -47,19 +50,101 @@ def check_name(kind: str, name: Any, valid: Iterable[str]) -> str:
     return str(name)
 
 
+def scenario_env_ids() -> dict[str, tuple[str, str]]:
+    """Every scenario's Gymnasium and PettingZoo id, mapped to (the base env id, the scenario name)."""
+    from coalenv.scenarios import SCENARIOS
+
+    out = {}
+    for s in SCENARIOS.values():
+        out[s.gym_id] = (SINGLE_AGENT_ID, s.name)
+        out[s.pettingzoo_id] = (MULTI_AGENT_ID, s.name)
+    return out
+
+
+def split_env_id(env_id: str) -> tuple[str, str | None]:
+    """``(base env id, scenario name)`` of an env id: a scenario's id names both
+    (``coalenv/PlatoonMA-Hetero-v1`` is ``(coalenv/PlatoonMA-v1, "hetero")``); a base id no scenario."""
+    return scenario_env_ids().get(env_id, (env_id, None))
+
+
+def check_env_id(env_id: Any) -> str:
+    """A base env id (`ENV_IDS`) or a scenario's id, as given; else a `ConfigError` with the nearest."""
+    ids = scenario_env_ids()
+    if isinstance(env_id, str) and (env_id in ENV_IDS or env_id in ids):
+        return env_id
+    every = [*ENV_IDS, *ids]
+    near = difflib.get_close_matches(env_id, every, n=1, cutoff=0.4) if isinstance(env_id, str) else []
+    hint = f"; did you mean {near[0]!r}?" if near else ""
+    raise ConfigError(
+        f"unknown env {shown(env_id)}: valid names are {list(ENV_IDS)} or a scenario's id "
+        f"(coalenv/Platoon-<Tag>-v0, coalenv/PlatoonMA-<Tag>-v1){hint}"
+    )
+
+
+def scenario_platoon_fields(name: str) -> dict[str, Any]:
+    """The `PlatoonConfig` fields that scenario ``name`` sets: those that differ from
+    ``PlatoonConfig(n_cars=N)`` at its own N, and N itself when it is not the paper's. The fields
+    that follow from N (the chain, per-car values) are left to it, so ``platoon: {n_cars: 6}``
+    over the paper's scenario is the 6-car chain."""
+    import dataclasses
+
+    from coalenv import scenarios
+
+    cfg = scenarios.get(name).config
+    base = PlatoonConfig(n_cars=cfg.n_cars)
+    out = {"n_cars": cfg.n_cars} if cfg.n_cars != PlatoonConfig().n_cars else {}
+    for f in dataclasses.fields(PlatoonConfig):
+        if getattr(cfg, f.name) != getattr(base, f.name):
+            out[f.name] = cfg.to_dict()[f.name]
+    return out
+
+
+def check_scenario(name: Any) -> str:
+    """The name of the scenario ``name`` (`coalenv.scenarios.get`: its name, tag or ids, any case);
+    an unknown one is `coalenv.errors.UnknownScenarioError`, listing the names."""
+    from coalenv import scenarios
+
+    return scenarios.get(name).name
+
+
 @dataclass(frozen=True)
 class RunConfig:
-    """What a run is made of: the platoon and the env options (``config.yml``)."""
+    """What a run is made of: the env, the scenario, the platoon and the env options (``config.yml``).
 
-    env_id: str = "coalenv/Platoon-v0"
-    platoon: PlatoonConfig = field(default_factory=PlatoonConfig.paper)
-    env: EnvOptions = field(default_factory=EnvOptions)
+    ``platoon`` and ``env`` default to the scenario's (`coalenv.scenarios`); a scenario's
+    Gymnasium or PettingZoo id as ``env_id`` is the base env on that scenario.
+    """
+
+    env_id: str = SINGLE_AGENT_ID
+    platoon: PlatoonConfig = None  # type: ignore[assignment]  # None: the scenario's
+    env: EnvOptions = None  # type: ignore[assignment]  # None: the scenario's
     shield_budget: float = 0.0
     """``B`` of ``coalenv/PlatoonShielded-v0`` (0: the paper's rule); only for that env."""
+    scenario: str = None  # type: ignore[assignment]  # None: the env id's, else the paper's
+    """The `coalenv.scenarios` name the platoon and env options start from (explicit ones override it)."""
 
     def __post_init__(self) -> None:
+        from coalenv import scenarios
         from coalenv.switching import check_budget
 
+        base, named = split_env_id(self.env_id)
+        scenario = DEFAULT_SCENARIO if self.scenario is None and named is None else self.scenario
+        scenario = check_scenario(named if scenario is None else scenario)
+        if named is not None and named != scenario:
+            raise ConfigError(
+                f"scenario: {self.env_id} is the scenario {named!r} but the run config says scenario {scenario!r}"
+            )
+        object.__setattr__(self, "env_id", base)
+        object.__setattr__(self, "scenario", scenario)
+        s = scenarios.get(scenario)
+        if self.platoon is None:
+            object.__setattr__(self, "platoon", s.config)
+        elif not isinstance(self.platoon, PlatoonConfig):
+            raise ConfigError(f"platoon: expected a PlatoonConfig but found {type(self.platoon).__name__}")
+        if self.env is None:
+            object.__setattr__(self, "env", s.options)
+        elif not isinstance(self.env, EnvOptions):
+            raise ConfigError(f"env: expected EnvOptions but found {type(self.env).__name__}")
         object.__setattr__(self, "shield_budget", check_budget(self.shield_budget))
         if self.shield_budget != 0.0 and self.env_id != SHIELDED_ID:
             raise ConfigError(
@@ -68,32 +153,53 @@ class RunConfig:
             )
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], env_id: str | None = None) -> RunConfig:
+    def from_mapping(cls, data: Mapping[str, Any], env_id: str | None = None, scenario: str | None = None) -> RunConfig:
+        """A run config from its mapping; ``env_id`` and ``scenario`` (the command line's
+        ``--env`` and ``--scenario``) replace the mapping's. The scenario's platoon and env
+        options are the defaults that the mapping's ``platoon`` and ``env`` keys update."""
+        from coalenv import scenarios
+
         data = mapping("run config", data, none_ok=False)
         unknown = unknown_keys(data, RUN_KEYS)
         if unknown:
             raise UnknownKeyError(f"run config: unknown key(s) {unknown}; valid keys are {list(RUN_KEYS)}")
         env_opts = mapping("env", data.get("env"))
         check_keys(EnvOptions, env_opts)
-        eid = env_id or data.get("env_id", "coalenv/Platoon-v0")
-        eid = check_name("env", eid, ENV_IDS)
+        platoon = mapping("platoon", data.get("platoon"))
+        check_keys(PlatoonConfig, platoon)
+        eid = check_env_id(env_id or data.get("env_id", SINGLE_AGENT_ID))
+        named = split_env_id(eid)[1]
+        given = data.get("scenario")
+        if scenario is not None and given is not None and check_scenario(scenario) != check_scenario(given):
+            asked, says = check_scenario(scenario), check_scenario(given)
+            raise ConfigError(f"scenario: {asked!r} was asked for but the run config says {says!r}")
+        name = check_scenario(next((x for x in (scenario, given, named) if x is not None), DEFAULT_SCENARIO))
+        s = scenarios.get(name)
         return cls(
             eid,
-            PlatoonConfig.from_dict(mapping("platoon", data.get("platoon"))),
-            EnvOptions(**env_opts),
+            PlatoonConfig.from_dict({**scenario_platoon_fields(name), **platoon}),
+            EnvOptions(**{**s.env_options, **env_opts}),
             data.get("shield_budget", 0.0),
+            name,
         )
 
     @classmethod
-    def from_file(cls, path: str | Path | None, env_id: str | None = None) -> RunConfig:
-        if path is None:
-            return cls(check_name("env", env_id or "coalenv/Platoon-v0", ENV_IDS))
-        return cls.from_mapping(read_mapping(path, "run config"), env_id)
+    def from_file(cls, path: str | Path | None, env_id: str | None = None, scenario: str | None = None) -> RunConfig:
+        """The run config of file ``path`` (None: the defaults), with ``env_id`` and ``scenario``
+        replacing the file's (`from_mapping`)."""
+        data = {} if path is None else read_mapping(path, "run config")
+        return cls.from_mapping(data, env_id, scenario)
 
     def to_dict(self) -> dict[str, Any]:
+        """The mapping `from_mapping` reads back into this config (the platoon and options in full)."""
         import dataclasses
 
-        out = {"env_id": self.env_id, "platoon": self.platoon.to_dict(), "env": dataclasses.asdict(self.env)}
+        out = {
+            "env_id": self.env_id,
+            "scenario": self.scenario,
+            "platoon": self.platoon.to_dict(),
+            "env": dataclasses.asdict(self.env),
+        }
         if self.env_id == SHIELDED_ID:
             out["shield_budget"] = self.shield_budget
         return out
@@ -168,10 +274,16 @@ def check_spaces(model: Any, env: gym.Env | Any, what: str, hint: str = "") -> N
 
 __all__ = [
     "ALGOS",
+    "DEFAULT_SCENARIO",
     "ENV_IDS",
     "FixedInitialStates",
     "RunConfig",
+    "check_env_id",
     "check_name",
+    "check_scenario",
+    "scenario_env_ids",
+    "scenario_platoon_fields",
+    "split_env_id",
     "heldout_initial_states",
     "validation_initial_states",
 ]

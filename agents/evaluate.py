@@ -100,6 +100,11 @@ class HindsightRunner:
     Its cost is the schedule's, simulated as the env charges it; ``lower_bound`` and
     ``gap`` say how far from proven optimal that schedule is. No policy that decides
     from what it has seen so far can cost less than ``lower_bound`` on the episode.
+
+    Every schedule is replayed in the env on the same episode (``reset(seed, options)``, then
+    its topologies as actions): a bound whose cost is not what the env charges for its own
+    schedule is not a bound of this env's episodes and is refused (`ConfigError`), never
+    reported.
     """
 
     name: str
@@ -112,6 +117,13 @@ class HindsightRunner:
         base = self.env.unwrapped
         opts = {"initial_state": x0, "initial_estimate": xhat0}
         b = hindsight_bound(base.gain_table, base.options, seed, opts, certificate=self.certificate)
+        charged = self.env_cost(b.schedule, opts, seed)
+        if not math.isclose(charged, b.cost, rel_tol=REPLAY_RTOL, abs_tol=1e-6):
+            raise ConfigError(
+                f"policies: {self.name}: its schedule costs {b.cost:.6g} by the bound but {charged:.6g} in the env "
+                f"(episode seed {seed}): the bound does not describe this env's episodes "
+                f"(link_loss = {base.options.link_loss:g}, link_burst = {base.options.link_burst:g})"
+            )
         tops = list(b.schedule)
         # every link is on at reset
         switches = sum(a != b for a, b in zip([base.n_topologies - 1, *tops[:-1]], tops))
@@ -126,6 +138,27 @@ class HindsightRunner:
             "lower_bound": b.lower_bound,
             "gap": b.gap,
         }
+
+    def env_cost(self, schedule, opts: dict, seed: int) -> float:
+        """The env's summed ``cost_total`` of ``schedule`` (link bitmasks) on the episode ``seed``."""
+        import gymnasium as gym
+
+        env = self.env
+        space = env.action_space
+        env.reset(seed=seed, options=opts)
+        total = 0.0
+        for top in schedule:
+            discrete = isinstance(space, gym.spaces.Discrete)
+            action = int(top) if discrete else np.array([(int(top) >> i) & 1 for i in range(space.n)])
+            _, _, te, tr, info = env.step(action)
+            total += info["cost_total"]
+            if te or tr:
+                break
+        return total
+
+
+#: How closely the env must charge a hindsight schedule what the bound says it costs.
+REPLAY_RTOL = 1e-6
 
 
 def hindsight_certificate(name: str) -> str | float | None | bool:
@@ -154,7 +187,9 @@ def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner | Hindsigh
 
     cert = hindsight_certificate(name)
     if cert is not False:
-        return HindsightRunner(name, cert, run.make_env())
+        # the env without a shield, whatever the run's: the schedule is replayed as it is
+        plain = RunConfig("coalenv/Platoon-v0", run.platoon, run.env, scenario=run.scenario)
+        return HindsightRunner(name, cert, plain.make_env())
 
     m = re.fullmatch(r"oracle:(\d+)", name)
     if m:  # a deeper lookahead: oracle:D tries every sequence of D topologies
@@ -216,14 +251,14 @@ def load_model_runner(path: Path, run: RunConfig) -> PolicyRunner:
         import warnings
 
         warnings.warn(f"{label}: evaluated on another platoon or env options than it was trained on", stacklevel=2)
-    if RunConfig(env_id, run.platoon, run.env).multi_agent:
-        env = RunConfig(env_id, run.platoon, run.env).make_parallel_env()
+    if RunConfig(env_id, run.platoon, run.env, scenario=run.scenario).multi_agent:
+        env = RunConfig(env_id, run.platoon, run.env, scenario=run.scenario).make_parallel_env()
         check_spaces(model, _AgentSpaces(env), str(model_path), hint)
         return PolicyRunner(label, model, env, multi_agent=True)
     shielded = env_id == SHIELDED_ID
     # a shielded model runs behind the shield (and its budget) it was trained with
     budget = (trained.shield_budget if trained is not None else run.shield_budget) if shielded else 0.0
-    model_run = RunConfig(SHIELDED_ID if shielded else "coalenv/Platoon-v0", run.platoon, run.env, budget)
+    model_run = RunConfig(SHIELDED_ID if shielded else "coalenv/Platoon-v0", run.platoon, run.env, budget, run.scenario)
     env = model_run.make_env()
     check_spaces(model, env, str(model_path), hint)
     return PolicyRunner(label, model, env)

@@ -122,6 +122,7 @@ def train(
     checkpoint_freq: int = 20_000,
     argv: list[str] | None = None,
     empty_buffer: bool = False,
+    scenario: str | None = None,
 ) -> Path:
     """Train, checkpoint and save; returns the path of the final model.
 
@@ -129,9 +130,11 @@ def train(
     into it fails at once. ``resume`` continues from the newest checkpoint that loads and trains
     the remaining steps; an off-policy (DQN) checkpoint resumes with its replay buffer, or with an
     empty one only when ``empty_buffer`` is set. ``out/train.json`` records the step accounting.
+    ``scenario`` (a `coalenv.scenarios` name) gives the platoon and env options that ``config``
+    updates; a scenario's id as ``env_id`` does too. ``out/config.yml`` records it.
     """
     cls = algo_class(algo)
-    run = RunConfig.from_file(config, env_id)
+    run = RunConfig.from_file(config, env_id, scenario)
     if run.multi_agent and algo == "dqn":
         raise ConfigError("algorithm 'dqn' needs a Discrete action space; the multi-agent env is MultiBinary per car")
     timesteps = integer("timesteps", timesteps, 1)
@@ -416,7 +419,13 @@ def _check_resume_matches(out: Path, algo: str, run: RunConfig, seed: int, n_env
     saved_args, saved_cfg = saved["args.yml"], saved["config.yml"]
     now = {"algo": algo, "env": run.env_id, "seed": seed, "n_envs": n_envs, "policy": policy, "hyperparams": hp}
     diff = [k for k, v in now.items() if saved_args.get(k) != v]
-    if saved_cfg != yaml.safe_load(yaml.safe_dump(run.to_dict(), sort_keys=False)):
+    # compared as configs, not as text: a config.yml written before runs recorded their
+    # scenario reads back as the paper's scenario with its platoon and options in full
+    try:
+        same = RunConfig.from_mapping(saved_cfg) == run
+    except ConfigError:
+        same = False
+    if not same:
         diff.append("config")
     if diff:
         raise ConfigError(f"--resume: {out} was trained with other {diff}; resume with the same arguments")

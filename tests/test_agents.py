@@ -242,7 +242,7 @@ def test_the_train_command_passes_train_its_own_parameters(tmp_path, monkeypatch
     assert calls[-1] == {"algo": "ppo", "env_id": None, "timesteps": 64, "seed": 0, "out": out, "argv": None}
     every = ["--env", "coalenv/PlatoonShielded-v0", "--seed", "3", "--n-envs", "2", "--config", "c.yml"]
     every += ["--hyperparams", "h.yml", "--resume", "--eval-freq", "7", "--checkpoint-freq", "9"]
-    every += ["--no-progress", "--empty-buffer"]
+    every += ["--no-progress", "--empty-buffer", "--scenario", "hetero"]
     assert main(base + every) == 0
     assert calls[-1] == {
         "algo": "ppo",
@@ -259,5 +259,6 @@ def test_the_train_command_passes_train_its_own_parameters(tmp_path, monkeypatch
         "checkpoint_freq": 9,
         "argv": None,
         "empty_buffer": True,
+        "scenario": "hetero",
     }
     assert set(calls[-1]) == set(inspect.signature(real).parameters)  # the command reaches every parameter
