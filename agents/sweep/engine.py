@@ -186,6 +186,7 @@ def run_sweep(
     resume: bool = False,
     trial_fn: TrialFn | None = None,
     log: Callable[[str], None] = print,
+    quick: bool = False,
 ) -> SweepResult:
     """Validate ``spec``, run its trials as Ray tasks into ``out``, write the tables and plots.
 
@@ -193,10 +194,11 @@ def run_sweep(
     already initialised in this process is used as it is). ``out`` (default ``sweeps/NAME``) is
     held for the sweep (`coalenv.runfolder.claim_folder`) and never overwritten: a sweep folder
     is continued only with ``resume``. ``trial_fn(trial, folder)`` replaces `train_and_evaluate`
-    (tests use it to make trials fail).
+    (tests use it to make trials fail). ``quick`` runs the spec with its ``quick`` section merged
+    in (`agents.sweep.spec.apply_quick`; default ``out``: ``sweeps/NAME-quick``).
     """
     src = str(spec) if not isinstance(spec, Mapping) else "sweep spec"
-    sweep = load_sweep(spec, src)
+    sweep = load_sweep(spec, src, quick=quick)
     out = Path(out) if out is not None else Path("sweeps") / sweep.name
     if out.exists() and not out.is_dir():
         raise SweepError(f"{out}: exists and is not a folder")

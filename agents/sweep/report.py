@@ -39,7 +39,7 @@ def group_table(sweep: Sweep, results: Mapping[str, dict[str, Any]]) -> list[dic
     rows = []
     for trials in groups.values():
         ok = [results[t.id] for t in trials if results[t.id]["status"] == "finished"]
-        row: dict[str, Any] = dict(zip(sweep.group_vars, (trials[0].params[v] for v in sweep.group_vars)))
+        row: dict[str, Any] = dict(zip(sweep.group_vars, (trials[0].params.get(v) for v in sweep.group_vars)))
         row["seeds"] = [t.seed for t in trials if results[t.id]["status"] == "finished"]
         row["trials"] = len(trials)
         row["failed"] = [t.id for t in trials if results[t.id]["status"] != "finished"]
@@ -125,7 +125,7 @@ def gather(sweep: Sweep, results: Mapping[str, dict[str, Any]], out: Path) -> li
         r = results[t.id]
         m = r["metrics"] or {}
         per_trial.append(
-            [t.id, *(t.params[v] for v in sweep.swept), r["status"], r["attempts"], *(m.get(c) for c in cols)]
+            [t.id, *(t.params.get(v) for v in sweep.swept), r["status"], r["attempts"], *(m.get(c) for c in cols)]
             + [r["error"] or ""]
         )
     head = ["id", *sweep.swept, "status", "attempts", *cols, "error"]

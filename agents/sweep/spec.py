@@ -6,6 +6,13 @@ search is a plain seeded random search (`sample_space`): the points are drawn be
 so every trial is known, validated and given its id up front, and a rerun draws the same points.
 `load_sweep` checks every key, value and trial (platoon, env options, hyperparameters) and
 returns the `Sweep`; any error is a `ConfigError` naming the field and the trial.
+
+Named ``variants`` are sets of trial overrides (``ppo: {algo: ppo}``, ``mappo: {algo: ppo,
+env_id: coalenv/PlatoonMA-v1}``) that the ``variant`` variable sweeps like any other; a variant
+with ``algo: none`` trains nothing and only evaluates its ``policies`` (the reference policies
+of a scenario), once: the seed grid does not apply to it. A ``quick`` section is merged over the
+spec by ``load_sweep(..., quick=True)`` (``coalenv sweep SPEC --quick``): a smaller run of the
+same study. Why: docs/choices.md ("The scenario suite").
 """
 
 from __future__ import annotations
@@ -28,16 +35,20 @@ from coalenv.config import PlatoonConfig
 from coalenv.errors import ConfigError
 from coalenv.validate import integer, plain, shown
 
-from ..common import ALGOS, ENV_IDS, MULTI_AGENT_ID, RunConfig
+from ..common import ALGOS, MULTI_AGENT_ID, RunConfig, check_env_id, split_env_id
 from ..hyperparameters import MAX_ENVS, check_hyperparams
 
 #: Top-level keys of a spec.
-SPEC_KEYS = ("name", "description", "trial", "grid", "search", "metric", "mode")
+SPEC_KEYS = ("name", "description", "trial", "variants", "grid", "search", "metric", "mode", "quick")
+#: The ``algo`` of a trial that trains nothing and only evaluates its policies (a reference trial).
+NO_TRAINING = "none"
 #: Keys of the ``trial`` section (defaults of every trial).
 TRIAL_KEYS = (
     "algo",
     "seed",
     "env_id",
+    "scenario",
+    "shield_budget",
     "timesteps",
     "n_envs",
     "hyperparams",
@@ -55,6 +66,9 @@ SWEEP_VARS = {
     "algo": "trial",
     "seed": "trial",
     "env_id": "trial",
+    "scenario": "trial",
+    "variant": "variant",  # a name of the spec's variants: its overrides
+    "shield_budget": "trial",
     "timesteps": "trial",
     "n_cars": "platoon",
     "link_cost": "platoon",
@@ -82,12 +96,19 @@ SHORT = {
     "timesteps": "steps",
     "process_noise": "pnoise",
     "measurement_noise": "mnoise",
+    "scenario": "",
+    "variant": "",
+    "shield_budget": "B",
 }
+#: Variables whose values are names (a search draws them with ``choice`` only).
+NAME_VARS = ("algo", "env_id", "scenario", "variant")
 #: Tag of the random stream of a search: SeedSequence([SEARCH_TAG, search.seed]).
 SEARCH_TAG = 0x5E_A4C4
 DEFAULT_TRIAL: dict[str, Any] = {
     "seed": 0,
     "env_id": "coalenv/Platoon-v0",
+    "scenario": None,  # the env id's scenario, else the paper's
+    "shield_budget": 0.0,
     "n_envs": None,
     "hyperparams": None,
     "eval_episodes": 100,
@@ -110,11 +131,13 @@ class Trial:
 
     id: str
     params: dict[str, Any]
-    """The swept variables and their values for this trial (seed included)."""
+    """The swept variables and their values for this trial (seed included, unless it trains nothing)."""
     algo: str
-    seed: int
+    """An algorithm of `agents.common.ALGOS`, or ``"none"``: the trial only evaluates its policies."""
+    seed: int | None
+    """The training seed (None when the trial trains nothing)."""
     env_id: str
-    timesteps: int
+    timesteps: int | None
     n_envs: int | None
     hyperparams: dict[str, Any] | None
     """Overrides of the shipped hyperparameters of ``algo`` (None: the shipped ones)."""
@@ -125,15 +148,33 @@ class Trial:
     policies: tuple[str, ...]
     plots: bool
     run: dict[str, Any]
-    """`RunConfig.to_dict()` of the trial's platoon and env options."""
+    """`RunConfig.to_dict()` of the trial's scenario, platoon and env options."""
+    variant: str | None = None
+    """The name of the spec's variant the trial belongs to (None: the spec has none)."""
 
     def run_config(self) -> RunConfig:
         return RunConfig.from_mapping(self.run)
 
+    @property
+    def scenario(self) -> str:
+        return self.run["scenario"]
+
+    @property
+    def trains(self) -> bool:
+        """Whether the trial trains a model (``algo`` is not ``"none"``)."""
+        return self.algo != NO_TRAINING
+
     def definition(self) -> dict[str, Any]:
+        """Everything that makes the trial, as plain data (hashed into its id). The fields added
+        with scenarios and variants are left out at their defaults, so that a spec that uses
+        neither keeps the trial ids it had."""
         d = asdict(self)
         d.pop("id")
         d["policies"] = list(self.policies)
+        if d["variant"] is None:
+            d.pop("variant")
+        if d["run"].get("scenario") == "paper":
+            d["run"] = {k: v for k, v in d["run"].items() if k != "scenario"}
         return d
 
 
@@ -150,8 +191,13 @@ class Sweep:
     metric: str = "total"
     mode: str = "min"
     spec: dict[str, Any] = field(default_factory=dict)
+    """The spec as run (with ``--quick``: the ``quick`` section merged in)."""
     notes: list[str] = field(default_factory=list)
     """Remarks for the user (e.g. duplicate search samples, which are run once)."""
+    variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """The spec's named variants (their overrides), in the spec's order."""
+    quick: bool = False
+    """Whether the spec's ``quick`` section was applied."""
 
     @property
     def group_vars(self) -> list[str]:
@@ -193,8 +239,10 @@ def read_spec(path: str | Path) -> dict[str, Any]:
     return read_mapping(path, "sweep spec")
 
 
-def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> Sweep:
-    """Validate a spec (a mapping or a file) and expand it into trials; raises `ConfigError`."""
+def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None, quick: bool = False) -> Sweep:
+    """Validate a spec (a mapping or a file) and expand it into trials; raises `ConfigError`.
+
+    ``quick`` merges the spec's ``quick`` section over it first (`apply_quick`)."""
     if not isinstance(spec, Mapping):
         src = src or str(spec)
         name_default = Path(spec).stem
@@ -203,6 +251,10 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
         src = src or "sweep spec"
         name_default = "sweep"
     spec = _check_keys(src, (), plain(spec), SPEC_KEYS)  # numpy values as Python ones
+    if quick:
+        spec = apply_quick(src, spec, name_default)
+    elif "quick" in spec:
+        _check_keys(src, ("quick",), spec["quick"], [k for k in SPEC_KEYS if k != "quick"])
     name = spec.get("name", name_default)
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name):
         raise ConfigError(f"{src}: name: expected letters, digits, '.', '_' or '-' but found {name!r}")
@@ -216,6 +268,7 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
     base = {**DEFAULT_TRIAL, **base}
     grid = _check_grid(src, spec.get("grid"))
     space, samples, notes = _search(src, spec, grid)
+    variants = _check_variants(src, spec.get("variants"), grid, space)
     if "noise" in grid or "noise" in space:
         both = ("process_noise", "measurement_noise")
         if any(v in grid or v in space or v in (base.get("env") or {}) for v in both):
@@ -223,36 +276,130 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None) -> 
                 f"{src}: 'noise' sets both process_noise and measurement_noise; sweep either 'noise' or those two"
             )
     swept = list(grid) + [v for v in space if v not in grid]
-    if "algo" not in grid and "algo" not in space and "algo" not in base:
+    has_algo = "algo" in grid or "algo" in space or "algo" in base
+    if not has_algo and not (variants and all("algo" in v for v in variants.values())):
         raise ConfigError(f"{src}: no algorithm: set trial.algo or sweep grid.algo (one of {list(ALGOS)})")
     # the bounds of every distribution must be valid values too, even those no sample hits
     for var, (dist, args) in space.items():
         for i, v in enumerate(args if dist == "choice" else args[:2]):
-            _trial_fields(src, ("search", "space", var, dist, i), base, {var: v})
+            if var != "variant":  # a variant's trials are all built below, with the grid
+                point = {var: v, "variant": next(iter(variants))} if variants else {var: v}
+                _trial_fields(src, ("search", "space", var, dist, i), base, point, variants)
     combos = [dict(zip(grid, vals)) for vals in itertools.product(*grid.values())] if grid else [{}]
     trials, seen = [], {}
     for sample in samples:
         for combo in combos:
             params = {**combo, **sample}
             values = ", ".join(f"{k}={params[k]!r}" for k in swept)
-            t = build_trial(src, (f"{'search' if sample else 'grid'} trial ({values})",), base, params)
+            where = (f"{'search' if sample else 'grid'} trial ({values})",)
+            if _variant_algo(base, variants, params) == NO_TRAINING:
+                params.pop("seed", None)  # a trial that trains nothing runs once, whatever the seeds
+            t = build_trial(src, where, base, params, variants)
             if t.id in seen:
+                if not t.trains:
+                    continue  # the same reference trial, from another seed of the grid
                 raise ConfigError(f"{src}: two trials have the same parameters {params} (trial {t.id})")
             seen[t.id] = t
             trials.append(t)
+    once = sorted({t.variant or t.algo for t in trials if not t.trains and "seed" in swept})
+    if once:
+        notes.append(f"{', '.join(once)}: train nothing (algo none), so each runs once per setting, not once per seed")
     # every (algo, env) pair's hyperparameters, checked once, with each choice of a sampled name
     # crossed with the grid (a choice that no sample drew is still part of the spec)
-    names = {var: space[var][1] for var in ("algo", "env_id") if var in space}
+    names = {var: space[var][1] for var in ("algo", "env_id", "variant") if var in space}
     pairs = list(trials)
     for combo in combos if names else []:
         for vals in itertools.product(*names.values()):
-            pairs.append(build_trial(src, ("search", "space"), base, {**combo, **dict(zip(names, vals))}))
+            params = {**combo, **dict(zip(names, vals))}
+            if _variant_algo(base, variants, params) == NO_TRAINING:
+                params.pop("seed", None)
+            pairs.append(build_trial(src, ("search", "space"), base, params, variants))
     checked = set()
     for t in pairs:
-        if (t.algo, t.env_id) not in checked:
-            checked.add((t.algo, t.env_id))
+        key = (t.algo, t.env_id, json.dumps(t.hyperparams, sort_keys=True))
+        if t.trains and key not in checked:
+            checked.add(key)
             _check_hyperparams(src, t)
-    return Sweep(name, trials, swept, list(space), metric, mode, dict(spec), notes)
+    return Sweep(name, trials, swept, list(space), metric, mode, dict(spec), notes, variants, quick)
+
+
+def _merged(a: Mapping[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
+    """``b`` over ``a``, key by key: mappings are merged, anything else (lists too) replaced."""
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merged(out[k], v) if isinstance(out.get(k), Mapping) and isinstance(v, Mapping) else v
+    return out
+
+
+def apply_quick(src: str, spec: Mapping[str, Any], name_default: str = "sweep") -> dict[str, Any]:
+    """The spec with its ``quick`` section merged over it (`_merged`: mappings key by key, lists
+    and values replaced), named ``NAME-quick`` unless the section names it. A spec without one
+    is a `ConfigError`."""
+    if "quick" not in spec:
+        raise ConfigError(f"{src}: --quick: the spec has no quick section (overrides of a smaller run)")
+    quick = _check_keys(src, ("quick",), spec["quick"], [k for k in SPEC_KEYS if k != "quick"])
+    out = {k: v for k, v in spec.items() if k != "quick"}
+    out = _merged(out, quick)
+    if "name" not in quick:
+        out["name"] = f"{spec.get('name', name_default)}-quick"
+    return out
+
+
+def _check_variants(src: str, variants: Any, grid: Mapping[str, Any], space: Mapping[str, Any]) -> dict[str, dict]:
+    """The spec's ``variants``: names (as in trial ids) mapped to trial overrides, each key a
+    ``trial`` key that no grid or search variable sets; swept by ``variant`` exactly when given."""
+    swept = "variant" in grid or "variant" in space
+    if variants is None:
+        if swept:
+            where = "grid.variant" if "variant" in grid else "search.space.variant"
+            raise ConfigError(f"{src}: {where}: the spec has no variants section to take the names from")
+        return {}
+    if not isinstance(variants, Mapping) or not variants:
+        raise ConfigError(f"{src}: variants: expected a mapping of names to trial overrides but found {variants!r}")
+    out = {}
+    for name, over in variants.items():
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name):
+            raise ConfigError(f"{src}: variants: a name is letters, digits, '.', '_' or '-' but found {name!r}")
+        over = _check_keys(src, ("variants", name), over, TRIAL_KEYS)
+        for key in over:
+            if key in grid or key in space:
+                where = "grid" if key in grid else "search.space"
+                raise ConfigError(f"{src}: variants.{name}.{key}: {where}.{key} sweeps it too; set it in one place")
+        out[name] = over
+    if not swept:
+        raise ConfigError(f"{src}: variants: defined but never used; sweep them with grid.variant: {list(out)}")
+    given = grid["variant"] if "variant" in grid else space["variant"][1]
+    where = "grid.variant" if "variant" in grid else "search.space.variant.choice"
+    for v in given:
+        if v not in out:
+            near = difflib.get_close_matches(str(v), list(out), n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise ConfigError(f"{src}: {where}: unknown variant {v!r}; valid names are {list(out)}{hint}")
+    return out
+
+
+def _variant_algo(base: Mapping[str, Any], variants: Mapping[str, Any], params: Mapping[str, Any]) -> Any:
+    """The algorithm of the trial of ``params``: swept, else its variant's, else the default."""
+    if "algo" in params:
+        return params["algo"]
+    return (variants.get(params.get("variant")) or {}).get("algo", base.get("algo"))
+
+
+def _with_variant(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """The trial defaults with a variant's overrides: ``platoon`` and ``env`` merged key by key,
+    ``hyperparams`` per algorithm, every other key replaced."""
+    t = dict(base)
+    for k, v in over.items():
+        if k in ("platoon", "env") and isinstance(v, Mapping) and isinstance(t.get(k), Mapping):
+            t[k] = {**t[k], **v}
+        elif k == "hyperparams" and isinstance(v, Mapping) and isinstance(t.get(k), Mapping):
+            hp = {a: dict(x) for a, x in t[k].items() if isinstance(x, Mapping)}
+            for a, x in v.items():
+                hp[a] = {**hp.get(a, {}), **x} if isinstance(x, Mapping) else x
+            t[k] = hp
+        else:
+            t[k] = v
+    return t
 
 
 def _check_grid(src: str, grid: Any) -> dict[str, list]:
@@ -314,7 +461,7 @@ def _check_space(src: str, space: Any, grid: Mapping[str, Any]) -> dict[str, tup
         else:
             if not isinstance(args, list) or len(args) != 2:
                 raise ConfigError(f"{_where(src, *where)}: expected [low, high] but found {args!r}")
-            if var in ("algo", "env_id"):
+            if var in NAME_VARS:
                 raise ConfigError(f"{_where(src, *where)}: {var} is a name; sample it with choice")
             lo, hi = args
             if dist == "randint":
@@ -361,26 +508,42 @@ def sample_space(space: Mapping[str, tuple[str, list]], n: int, seed: int) -> li
     return points
 
 
-def build_trial(src: str, where: tuple, base: Mapping[str, Any], params: Mapping[str, Any]) -> Trial:
-    """The trial of the defaults ``base`` with the swept values ``params``, validated, with its id."""
-    trial = Trial(id="", **_trial_fields(src, where, base, params))
+def build_trial(
+    src: str,
+    where: tuple,
+    base: Mapping[str, Any],
+    params: Mapping[str, Any],
+    variants: Mapping[str, Mapping[str, Any]] | None = None,
+) -> Trial:
+    """The trial of the defaults ``base`` with the swept values ``params``, validated, with its id;
+    a ``variant`` among ``params`` brings its overrides from ``variants``."""
+    trial = Trial(id="", **_trial_fields(src, where, base, params, variants))
     return replace(trial, id=trial_id(trial))
 
 
-def _trial_fields(src: str, where: tuple, base: Mapping[str, Any], params: Mapping[str, Any]) -> dict[str, Any]:
+def _trial_fields(
+    src: str,
+    where: tuple,
+    base: Mapping[str, Any],
+    params: Mapping[str, Any],
+    variants: Mapping[str, Mapping[str, Any]] | None = None,
+) -> dict[str, Any]:
     """Validate the defaults with the swept values; the fields of their `Trial`, its id aside.
     ``where`` names the trial in errors."""
     from coalenv.episode import EnvOptions
 
     from ..train import MAX_TRAIN_SEED
 
-    t = dict(base)
+    variant = params.get("variant")
+    t = _with_variant(base, (variants or {})[variant]) if variant is not None else dict(base)
     platoon = _check_keys(
         src, ("trial", "platoon"), t.pop("platoon"), [f.name for f in dataclasses.fields(PlatoonConfig)]
     )
     env = _check_keys(src, ("trial", "env"), t.pop("env"), [f.name for f in dataclasses.fields(EnvOptions)])
     for var, v in params.items():
         dest = SWEEP_VARS[var]
+        if dest == "variant":
+            continue  # its overrides are in t already
         if dest == "trial":
             t[var] = v
         elif dest == "platoon":
@@ -390,20 +553,23 @@ def _trial_fields(src: str, where: tuple, base: Mapping[str, Any], params: Mappi
         else:
             env[var] = v
     here = _where(src, *where) if where else src
-    if t.get("algo") not in ALGOS:
-        near = difflib.get_close_matches(str(t.get("algo")), ALGOS, n=1)
+    algos = (*ALGOS, NO_TRAINING)
+    if t.get("algo") not in algos:
+        near = difflib.get_close_matches(str(t.get("algo")), algos, n=1)
         hint = f"; did you mean {near[0]!r}?" if near else ""
-        raise ConfigError(f"{here}: algo: expected one of {list(ALGOS)} but found {t.get('algo')!r}{hint}")
-    if t["env_id"] not in ENV_IDS:
-        near = difflib.get_close_matches(str(t["env_id"]), ENV_IDS, n=1)
-        hint = f"; did you mean {near[0]!r}?" if near else ""
-        raise ConfigError(f"{here}: env_id: expected one of {list(ENV_IDS)} but found {t['env_id']!r}{hint}")
-    if t["algo"] == "dqn" and t["env_id"] == MULTI_AGENT_ID:
+        raise ConfigError(f"{here}: algo: expected one of {list(algos)} but found {t.get('algo')!r}{hint}")
+    try:
+        check_env_id(t["env_id"])
+    except ConfigError as exc:
+        raise ConfigError(f"{here}: env_id: {exc}") from None
+    if t["algo"] == "dqn" and split_env_id(t["env_id"])[0] == MULTI_AGENT_ID:
         raise ConfigError(f"{here}: algo 'dqn' needs a Discrete action space; the multi-agent env is MultiBinary")
-    if "timesteps" not in t:
+    trains = t["algo"] != NO_TRAINING
+    if trains and "timesteps" not in t:
         raise ConfigError(f"{src}: trial.timesteps: required (env steps of training per trial)")
-    t["timesteps"] = _int(here, ("timesteps",), t["timesteps"], 1)
-    t["seed"] = _int(here, ("seed",), t["seed"], 0, MAX_TRAIN_SEED)
+    if trains:
+        t["timesteps"] = _int(here, ("timesteps",), t["timesteps"], 1)
+        t["seed"] = _int(here, ("seed",), t["seed"], 0, MAX_TRAIN_SEED)
     if t["n_envs"] is not None:
         t["n_envs"] = _int(here, ("n_envs",), t["n_envs"], 1, MAX_ENVS)
     # one evaluation episode is allowed: its statistics have no interval (ci95 None)
@@ -420,25 +586,49 @@ def _trial_fields(src: str, where: tuple, base: Mapping[str, Any], params: Mappi
             if not isinstance(v, Mapping):
                 raise ConfigError(f"{src}: trial.hyperparams.{a}: expected a mapping of hyperparameters")
         hp = dict(hp.get(t["algo"]) or {}) or None
+    data = {"env_id": t["env_id"], "platoon": platoon, "env": env}
+    if t["scenario"] is not None:
+        data["scenario"] = t["scenario"]
+    if t["shield_budget"] != 0.0:
+        data["shield_budget"] = t["shield_budget"]
     try:
-        run = RunConfig.from_mapping({"env_id": t["env_id"], "platoon": platoon, "env": env})
+        run = RunConfig.from_mapping(data)
     except ConfigError as exc:
         raise type(exc)(f"{here}: {exc}") from None
-    checked = ("algo", "seed", "env_id", "timesteps", "n_envs", "eval_episodes", "eval_seed", "eval_freq")
+    checked = ("algo", "seed", "timesteps", "n_envs", "eval_episodes", "eval_seed", "eval_freq")
     fields = {k: t[k] for k in (*checked, "checkpoint_freq", "plots")}  # each one checked above
-    return {**fields, "params": dict(params), "hyperparams": hp, "policies": policies, "run": run.to_dict()}
+    fields["env_id"] = run.env_id  # a scenario's id is the base env on the scenario (in run)
+    if not trains:  # nothing of the training makes the trial: a change of it keeps the trial's id
+        fields.update(seed=None, timesteps=None, n_envs=None, eval_freq=None, checkpoint_freq=None)
+        hp = None
+    return {
+        **fields,
+        "params": dict(params),
+        "hyperparams": hp,
+        "policies": policies,
+        "run": run.to_dict(),
+        "variant": variant,
+    }
 
 
 def _check_policies(here: str, policies: Any) -> tuple[str, ...]:
-    from ..evaluate import BUILTIN
+    from ..evaluate import BUILTIN, hindsight_certificate
 
     if not isinstance(policies, list) or not all(isinstance(p, str) for p in policies):
         raise ConfigError(f"{here}: policies: expected a list of policy names but found {policies!r}")
+    named = [*BUILTIN, "lmi:box", "lmi:ellipsoid", "hindsight", "hindsight:paper"]
     for p in policies:
-        if p not in BUILTIN and not re.fullmatch(r"oracle:[1-9]\d*", p):
-            near = difflib.get_close_matches(p, BUILTIN, n=1)
+        if p.startswith("hindsight:"):
+            try:
+                hindsight_certificate(p)  # hindsight:paper or hindsight:B with a valid budget
+            except ConfigError as exc:
+                raise type(exc)(f"{here}: {exc}") from None
+        elif p not in named and not re.fullmatch(r"oracle:[1-9]\d*", p):
+            near = difflib.get_close_matches(p, named, n=1)
             hint = f"; did you mean {near[0]!r}?" if near else ""
-            raise ConfigError(f"{here}: policies: unknown policy {p!r}{hint} Valid: {list(BUILTIN)} or oracle:DEPTH")
+            raise ConfigError(
+                f"{here}: policies: unknown policy {p!r}{hint} Valid: {named}, oracle:DEPTH or hindsight:B"
+            )
     # the LMI switcher is always scored: it is the reference of the paired difference
     return ("lmi", *dict.fromkeys(p for p in policies if p != "lmi"))
 

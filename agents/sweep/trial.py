@@ -69,9 +69,13 @@ def run_command(argv: list[str], folder: Path) -> None:
         raise RuntimeError(f"{shlex.join(argv)} exited with status {status}")
 
 
-def trial_commands(trial: Trial) -> tuple[list[str], list[str]]:
+def trial_commands(trial: Trial) -> tuple[list[str] | None, list[str]]:
     """The `coalenv train` and `coalenv evaluate` commands of ``trial``, run from its folder
-    (which holds ``run_config.yml`` and, with hyperparameter updates, ``hyperparams.yml``)."""
+    (which holds ``run_config.yml`` and, with hyperparameter updates, ``hyperparams.yml``);
+    a trial that trains nothing (``algo: none``) has no train command (None) and evaluates its
+    policies alone."""
+    if not trial.trains:
+        return None, _evaluate_command(trial, trial.policies)
     train = ["coalenv", "train", "--algo", trial.algo, "--env", trial.env_id, "--timesteps", str(trial.timesteps)]
     train += ["--seed", str(trial.seed), "--config", "run_config.yml", "--out", "train", "--no-progress"]
     train += ["--eval-freq", str(trial.eval_freq), "--checkpoint-freq", str(trial.checkpoint_freq)]
@@ -79,15 +83,20 @@ def trial_commands(trial: Trial) -> tuple[list[str], list[str]]:
         train += ["--n-envs", str(trial.n_envs)]
     if trial.hyperparams:
         train += ["--hyperparams", "hyperparams.yml"]
-    evaluate = ["coalenv", "evaluate", "--policies", ",".join(["./train", *trial.policies])]
+    return train, _evaluate_command(trial, ("./train", *trial.policies))
+
+
+def _evaluate_command(trial: Trial, policies) -> list[str]:
+    evaluate = ["coalenv", "evaluate", "--policies", ",".join(policies)]
     evaluate += ["--episodes", str(trial.eval_episodes), "--seed", str(trial.eval_seed), "--config", "run_config.yml"]
-    evaluate += ["--json", "evaluate/eval.json"] + (["--plots", "evaluate/plots"] if trial.plots else [])
-    return train, evaluate
+    return evaluate + ["--json", "evaluate/eval.json"] + (["--plots", "evaluate/plots"] if trial.plots else [])
 
 
 def train_and_evaluate(trial: Trial, folder: Path) -> dict[str, Any]:
     """Train and evaluate ``trial`` into ``folder`` by running its two commands (`trial_commands`)
-    there; returns the metrics of the trained model (from ``evaluate/eval.json``) and timings."""
+    there; returns the metrics of the trained model (from ``evaluate/eval.json``) and timings.
+    A trial that trains nothing only evaluates; its metrics are its first policy's, the LMI
+    switcher's (every policy's are in ``evaluate/eval.json``)."""
     from coalenv.config import DesignOptions
     from coalenv.gains import design_gains
 
@@ -96,21 +105,20 @@ def train_and_evaluate(trial: Trial, folder: Path) -> dict[str, Any]:
     if trial.hyperparams:
         write_text(folder / "hyperparams.yml", yaml.safe_dump({trial.env_id: trial.hyperparams}, sort_keys=False))
     train_cmd, eval_cmd = trial_commands(trial)
-    write_text(
-        folder / "commands.txt",
-        "# run from this folder to redo the trial\n" + shlex.join(train_cmd) + "\n" + shlex.join(eval_cmd) + "\n",
-    )
+    lines = [shlex.join(c) for c in (train_cmd, eval_cmd) if c is not None]
+    write_text(folder / "commands.txt", "# run from this folder to redo the trial\n" + "\n".join(lines) + "\n")
     t0 = time.perf_counter()
     # design (or load) the gains in this process: a trial has one CPU, and the cached table is
     # what the envs then load (the cache key does not depend on the number of processes)
     design_gains(run.platoon, DesignOptions(processes=1))
     t_design = time.perf_counter() - t0
-    run_command(train_cmd, folder)
+    if train_cmd is not None:
+        run_command(train_cmd, folder)
     t1 = time.perf_counter()
     run_command(eval_cmd, folder)
     t2 = time.perf_counter()
     doc = json.loads((folder / "evaluate" / "eval.json").read_text())
-    label = next(iter(doc["policies"]))  # the trained model comes first
+    label = next(iter(doc["policies"]))  # the trained model comes first (else the LMI switcher)
     entry = doc["policies"][label]
     metrics: dict[str, Any] = {m: entry[m]["mean"] for m in ("total", "J_x", "J_e", "comm", "links_mean", "switches")}
     metrics["total_std"] = entry["total"]["std"]
