@@ -1,5 +1,5 @@
 """What a sweep's results become: the group table (mean ± std across seeds), results.md, the
-CSV files and one plot per swept variable."""
+CSV files and one plot per swept variable; with variants, the suite table too (`agents.sweep.suite`)."""
 
 from __future__ import annotations
 
@@ -131,6 +131,10 @@ def gather(sweep: Sweep, results: Mapping[str, dict[str, Any]], out: Path) -> li
     head = ["id", *sweep.swept, "status", "attempts", *cols, "error"]
     written.append(write_csv(out / "trials.csv", head, per_trial))
     written += plot_sweep(sweep, rows, out / "plots")
+    if sweep.variants:  # a study of variants: the suite table, policies x scenarios
+        from .suite import write_suite
+
+        written += write_suite(sweep, results, out)
     return written
 
 

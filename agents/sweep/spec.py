@@ -8,7 +8,8 @@ so every trial is known, validated and given its id up front, and a rerun draws 
 returns the `Sweep`; any error is a `ConfigError` naming the field and the trial.
 
 Named ``variants`` are sets of trial overrides (``ppo: {algo: ppo}``, ``mappo: {algo: ppo,
-env_id: coalenv/PlatoonMA-v1}``) that the ``variant`` variable sweeps like any other; a variant
+env_id: coalenv/PlatoonMA-v1}``) that the ``variant`` variable sweeps like any other (``only:
+{scenario: [...]}`` crosses a variant with some of the grid's values alone); a variant
 with ``algo: none`` trains nothing and only evaluates its ``policies`` (the reference policies
 of a scenario), once: the seed grid does not apply to it. A ``quick`` section is merged over the
 spec by ``load_sweep(..., quick=True)`` (``coalenv sweep SPEC --quick``): a smaller run of the
@@ -292,6 +293,8 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None, qui
             params = {**combo, **sample}
             values = ", ".join(f"{k}={params[k]!r}" for k in swept)
             where = (f"{'search' if sample else 'grid'} trial ({values})",)
+            if _skipped(variants, params):
+                continue
             if _variant_algo(base, variants, params) == NO_TRAINING:
                 params.pop("seed", None)  # a trial that trains nothing runs once, whatever the seeds
             t = build_trial(src, where, base, params, variants)
@@ -311,6 +314,8 @@ def load_sweep(spec: Mapping[str, Any] | str | Path, src: str | None = None, qui
     for combo in combos if names else []:
         for vals in itertools.product(*names.values()):
             params = {**combo, **dict(zip(names, vals))}
+            if _skipped(variants, params):
+                continue
             if _variant_algo(base, variants, params) == NO_TRAINING:
                 params.pop("seed", None)
             pairs.append(build_trial(src, ("search", "space"), base, params, variants))
@@ -360,7 +365,9 @@ def _check_variants(src: str, variants: Any, grid: Mapping[str, Any], space: Map
     for name, over in variants.items():
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name):
             raise ConfigError(f"{src}: variants: a name is letters, digits, '.', '_' or '-' but found {name!r}")
-        over = _check_keys(src, ("variants", name), over, TRIAL_KEYS)
+        over = _check_keys(src, ("variants", name), over, (*TRIAL_KEYS, "only"))
+        if "only" in over:
+            over["only"] = _check_only(src, name, over["only"], grid)
         for key in over:
             if key in grid or key in space:
                 where = "grid" if key in grid else "search.space"
@@ -378,6 +385,27 @@ def _check_variants(src: str, variants: Any, grid: Mapping[str, Any], space: Map
     return out
 
 
+def _check_only(src: str, name: str, only: Any, grid: Mapping[str, Any]) -> dict[str, list]:
+    """A variant's ``only``: grid variables mapped to the values the variant is crossed with."""
+    where = f"variants.{name}.only"
+    only = _check_keys(src, ("variants", name, "only"), only, [v for v in grid if v != "variant"])
+    if not only:
+        raise ConfigError(f"{src}: {where}: expected grid variables mapped to lists of their values")
+    for var, values in only.items():
+        if not isinstance(values, (list, tuple)) or not values:
+            raise ConfigError(f"{src}: {where}.{var}: expected a non-empty list of values but found {values!r}")
+        for v in values:
+            if v not in grid[var]:
+                raise ConfigError(f"{src}: {where}.{var}: {v!r} is not one of grid.{var}'s values {grid[var]}")
+    return {var: list(values) for var, values in only.items()}
+
+
+def _skipped(variants: Mapping[str, Any], params: Mapping[str, Any]) -> bool:
+    """Whether the variant of ``params`` is not crossed with them (its ``only`` leaves them out)."""
+    only = (variants.get(params.get("variant")) or {}).get("only") or {}
+    return any(params.get(var) not in values for var, values in only.items())
+
+
 def _variant_algo(base: Mapping[str, Any], variants: Mapping[str, Any], params: Mapping[str, Any]) -> Any:
     """The algorithm of the trial of ``params``: swept, else its variant's, else the default."""
     if "algo" in params:
@@ -390,6 +418,8 @@ def _with_variant(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str,
     ``hyperparams`` per algorithm, every other key replaced."""
     t = dict(base)
     for k, v in over.items():
+        if k == "only":
+            continue  # which trials the variant has, not what they are
         if k in ("platoon", "env") and isinstance(v, Mapping) and isinstance(t.get(k), Mapping):
             t[k] = {**t[k], **v}
         elif k == "hyperparams" and isinstance(v, Mapping) and isinstance(t.get(k), Mapping):
