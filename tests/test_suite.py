@@ -1,7 +1,12 @@
 """The scenario suite: runs on named scenarios, sweep variants and the quick section, the shipped
 suite spec, and a tiny suite through the real Ray engine with its table cross-checked."""
 
+import copy
+import csv
 import json
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -22,7 +27,7 @@ from agents.common import (  # noqa: E402
     split_env_id,
 )
 from agents.evaluate import evaluate, summarize  # noqa: E402
-from agents.sweep.suite import combined_interval  # noqa: E402
+from agents.sweep.suite import combined_interval, write_suite  # noqa: E402
 from coalenv import scenarios  # noqa: E402
 from coalenv.episode import EnvOptions  # noqa: E402
 from coalenv.errors import ConfigError, UnknownScenarioError  # noqa: E402
@@ -90,9 +95,7 @@ def test_held_out_episodes_are_the_scenarios_whatever_the_env_id():
 def test_bad_scenarios_are_errors_that_name_the_field(tmp_path, capsys):
     with pytest.raises(UnknownScenarioError, match=r"^scenario: unknown name 'hetro'; valid names are \['paper'"):
         RunConfig.from_mapping({"scenario": "hetro"})
-    with pytest.raises(
-        ConfigError, match=r"unknown env 'coalenv/Platoon-Hetro-v0'.*mean 'coalenv/Platoon-Hetero"
-    ):
+    with pytest.raises(ConfigError, match=r"unknown env 'coalenv/Platoon-Hetro-v0'.*mean 'coalenv/Platoon-Hetero"):
         RunConfig.from_mapping({"env_id": "coalenv/Platoon-Hetro-v0"})
     with pytest.raises(ConfigError, match=r"scenario: coalenv/Platoon-Hetero-v0 is the scenario 'hetero'.*'paper'"):
         RunConfig.from_mapping({"env_id": "coalenv/Platoon-Hetero-v0", "scenario": "paper"})
@@ -145,35 +148,45 @@ def test_the_suite_spec_expands_every_trial_with_its_variant():
     assert raw["grid"]["scenario"] == scenarios.names()
     learners = ["ppo", "dqn", "mappo", "ppo-shield-0", "ppo-shield-0.1"]
     small = [n for n in scenarios.names() if scenarios.get(n).config.n_cars == 4]
-    assert len(s.trials) == 9 * 5 * 3 + 9 + len(small) + 9 and len({t.id for t in s.trials}) == len(s.trials)
     by = {}
     for t in s.trials:
         by.setdefault((t.variant, t.scenario), []).append(t)
-    for sc in scenarios.names():
-        for v in learners:
-            assert sorted(t.seed for t in by[(v, sc)]) == [0, 1, 2]
-        for v in ("reference", "bounds"):
-            (t,) = by[(v, sc)]
+    # the shield's box at N = 6, the box and the bounds at N = 8, the oracle beyond N = 4: left out
+    absent = {("ppo-shield-0", "chain6"), ("ppo-shield-0.1", "chain6"), ("lmi-box", "longlink8")}
+    absent |= {("bounds", "longlink8")} | {("oracle", sc) for sc in scenarios.names() if sc not in small}
+    assert set(by) == {(v, sc) for v in raw["grid"]["variant"] for sc in scenarios.names()} - absent
+    assert len(s.trials) == (5 * 9 - 2) * 3 + 9 + (9 - 1) + len(small) + (9 - 1) == 161
+    assert len({t.id for t in s.trials}) == len(s.trials)
+    for (v, _), trials in by.items():
+        if v in learners:
+            assert sorted(t.seed for t in trials) == [0, 1, 2] and all(t.algo != "none" for t in trials)
+        else:
+            (t,) = trials
             assert t.algo == "none" and t.seed is None and t.timesteps is None and "seed" not in t.params
-        assert (("oracle", sc) in by) == (sc in small)
     for t in s.trials:  # every policy of a scenario on the same held-out episodes
         assert (t.eval_episodes, t.eval_seed) == (100, 0)
         assert RunConfig.from_mapping(t.run).platoon == scenarios.get(t.scenario).config
     ma = by[("mappo", "hetero")][0]
-    assert (ma.algo, ma.env_id, ma.timesteps) == ("ppo", MULTI_AGENT_ID, 400000)
+    assert (ma.algo, ma.env_id, ma.timesteps) == ("ppo", MULTI_AGENT_ID, 240000)
     for v, budget in (("ppo-shield-0", 0.0), ("ppo-shield-0.1", 0.1)):
         t = by[(v, "lossy")][0]
         assert t.env_id == SHIELDED_ID and t.run["shield_budget"] == budget and t.run["env"]["link_loss"] == 0.2
-    assert by[("dqn", "paper")][0].algo == "dqn" and by[("ppo", "paper")][0].timesteps == 100000
+    assert by[("dqn", "paper")][0].algo == "dqn" and by[("ppo", "paper")][0].timesteps == 60000
     assert by[("bounds", "paper")][0].policies == ("lmi", "hindsight", "hindsight:paper")
-    assert "oracle" not in by[("reference", "paper")][0].policies
+    assert by[("reference", "longlink8")][0].policies == (
+        "lmi",
+        "lmi:ellipsoid",
+        "centralized",
+        "decentralized",
+        "random",
+    )
     # the quick section: one seed, short training, fewer episodes, another name and other ids
     q = sw.load_sweep(SUITE, quick=True)
     assert q.name == "suite-quick" and q.quick and "quick" not in q.spec
-    assert len(q.trials) == 9 * 5 + 9 + len(small) + 9
+    assert len(q.trials) == (5 * 9 - 2) + 9 + (9 - 1) + len(small) + (9 - 1)
     assert {t.seed for t in q.trials if t.trains} == {0} and {t.eval_episodes for t in q.trials} == {10}
-    assert {t.timesteps for t in q.trials if t.trains} == {4096, 16384}
-    assert {t.timesteps for t in q.trials if t.variant == "mappo"} == {16384}
+    assert {t.timesteps for t in q.trials if t.variant == "mappo"} == {8192}
+    assert {t.timesteps for t in q.trials if t.trains and t.variant != "mappo"} == {2048}
     assert not {t.id for t in q.trials} & {t.id for t in s.trials}
 
 
@@ -209,9 +222,14 @@ def spec_with(**changes):
             r"variants\.ppo\.scenario: grid\.scenario sweeps it too",
         ),
         (
-            {"variants": {"ppo": {"algo": "ppo", "only": {"scenario": ["chain6"]}}}},
+            {"variants": {"ppo": {"algo": "ppo", "only": {"seed": [0, 5]}}, "ref": {"algo": "none"}}},
             ConfigError,
-            r"variants\.ppo\.only\.scenario: 'chain6' is not one of grid\.scenario's values",
+            r"variants\.ppo\.only\.seed: 5 is not one of grid\.seed's values \[0, 1\]",
+        ),
+        (
+            {"variants": {"ppo": {"algo": "ppo", "only": {"scenario": ["chain7"]}}, "ref": {"algo": "none"}}},
+            UnknownScenarioError,
+            r"variants\.ppo\.only\.scenario: scenario: unknown name 'chain7'",
         ),
         (
             {"variants": {"ppo": {"algo": "ppo"}, "ref": {"algo": "none", "policies": ["hindsight:-1"]}}},
@@ -295,3 +313,167 @@ def test_the_combined_interval_is_the_paired_t_interval_for_one_seed_and_covers_
         e_lo, e_hi = combined_interval(x.mean(axis=0, keepdims=True))[1]
         narrow += e_lo <= 0.0 <= e_hi
     assert hits / 1500 >= 0.95 and narrow / 1500 < 0.9
+
+
+# ------------------------------------------------------------------ a tiny suite on the real engine
+
+
+def tiny_suite_spec() -> dict:
+    """The shipped suite, cut down: 2 scenarios, one seed, 256 steps, 3 held-out episodes of 5 s."""
+    spec = yaml.safe_load(SUITE.read_text())
+    spec.pop("quick")
+    spec["name"] = "tiny-suite"
+    spec["trial"].update(
+        timesteps=256,
+        n_envs=2,
+        eval_episodes=3,
+        eval_freq=10**6,
+        checkpoint_freq=10**6,
+        hyperparams={"ppo": {"n_steps": 64, "batch_size": 64, "n_epochs": 1}},
+        env={"horizon_s": 5.0},
+    )
+    keep = ("ppo", "ppo-shield-0.1", "reference", "lmi-box", "bounds")
+    spec["variants"] = {k: spec["variants"][k] for k in keep}
+    spec["grid"] = {"scenario": ["paper", "costly"], "variant": list(keep), "seed": [0]}
+    return spec
+
+
+@pytest.fixture(scope="module")
+def tiny_suite(tmp_path_factory):
+    """The tiny suite run once on a local 2-worker Ray: (spec, sweep result, sweep folder)."""
+    import os
+
+    tmp = tmp_path_factory.mktemp("suite")
+    old = os.environ.get("COALENV_CACHE_DIR")
+    os.environ["COALENV_CACHE_DIR"] = str(tmp / "cache")
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        spec = tiny_suite_spec()
+        res = sw.run_sweep(spec, tmp / "sw", log=lambda s: None)
+    finally:
+        ray.shutdown()
+        if old is None:
+            os.environ.pop("COALENV_CACHE_DIR")
+        else:
+            os.environ["COALENV_CACHE_DIR"] = old
+    return spec, res, tmp / "sw"
+
+
+def read_suite_csv(path: Path) -> dict[tuple[str, str], dict]:
+    with open(path) as fh:
+        return {(r["policy"], r["scenario"]): r for r in csv.DictReader(fh)}
+
+
+def trial_of(res, variant: str, scenario: str) -> str:
+    (tid,) = [
+        i for i, r in res.results.items() if r["trial"]["variant"] == variant and r["params"]["scenario"] == scenario
+    ]
+    return tid
+
+
+def test_the_tiny_suite_table_is_what_evaluate_says(tiny_suite, tmp_path):
+    spec, res, out = tiny_suite
+    assert not res.failed and len(res.results) == 2 * 2 + 2 * 3
+    for p in ("suite.md", "suite.csv", "suite.json", "suite/paper.png", "suite/costly.png"):
+        assert (out / p).stat().st_size > 0, p
+    table = read_suite_csv(out / "suite.csv")
+    rows = list(dict.fromkeys(k[0] for k in table))
+    assert rows == ["ppo", "ppo-shield-0.1", "lmi", "lmi:ellipsoid", "centralized", "decentralized", "random"] + [
+        "lmi:box",
+        "hindsight",
+        "hindsight:paper",
+    ]
+    for sc in ("paper", "costly"):
+        lmi = table[("lmi", sc)]
+        assert float(lmi["vs_lmi_pct"]) == 0.0 and float(lmi["vs_lmi_ci_low"]) == float(lmi["vs_lmi_ci_high"]) == 0.0
+        assert table[("lmi:box", sc)]["vs_lmi_pct"] == "0.0"  # N = 4: auto is the box
+        bound = table[("hindsight", sc)]
+        assert abs(float(bound["regret_pct"])) < 1e-6  # the bound's own schedule: exact here
+        assert float(bound["vs_lmi_pct"]) <= float(table[("hindsight:paper", sc)]["vs_lmi_pct"]) + 1e-9
+        for r in table.values():
+            assert r["episodes"] == "3" and r["remark"] == ""
+    # an independent recomputation: `coalenv evaluate` of the trained model on the scenario
+    tid = trial_of(res, "ppo", "costly")
+    cfg = tmp_path / "horizon.yml"
+    cfg.write_text("env: {horizon_s: 5.0}\n")
+    policies = f"{out / 'trials' / tid / 'train'},lmi,hindsight"
+    argv = ["evaluate", "--policies", policies, "--scenario", "costly", "--config", str(cfg), "--episodes", "3"]
+    assert main([*argv, "--seed", "0", "--json", str(tmp_path / "e.json")]) == 0
+    doc = json.loads((tmp_path / "e.json").read_text())
+    assert doc["config"]["scenario"] == "costly" and doc["config"]["platoon"]["link_cost"] == 12.0
+    model = doc["policies"]["ppo:train"]
+    lmi_mean = doc["policies"]["lmi"]["total"]["mean"]
+    cell = table[("ppo", "costly")]
+    assert float(cell["vs_lmi_pct"]) == pytest.approx(100 * model["vs_lmi"]["relative"], rel=1e-9)
+    lo, hi = model["vs_lmi"]["ci95"]
+    assert float(cell["vs_lmi_ci_low"]) == pytest.approx(100 * lo / lmi_mean, rel=1e-9)
+    assert float(cell["vs_lmi_ci_high"]) == pytest.approx(100 * hi / lmi_mean, rel=1e-9)
+    assert float(cell["regret_pct"]) == pytest.approx(100 * model["regret_vs_bound"]["relative"], rel=1e-9)
+    assert cell["n_used"] == "1" and cell["n_planned"] == "1"
+    # a reference row: the decentralized policy on the paper's scenario, evaluated here
+    run = RunConfig.from_mapping({"scenario": "paper", "env": {"horizon_s": 5.0}})
+    ref = evaluate(["lmi", "decentralized"], run, episodes=3, seed=0)["policies"]["decentralized"]["vs_lmi"]
+    assert float(table[("decentralized", "paper")]["vs_lmi_pct"]) == pytest.approx(100 * ref["relative"], rel=1e-9)
+    md = (out / "suite.md").read_text()
+    text = (
+        f"{float(cell['vs_lmi_pct']):+.2f} [{float(cell['vs_lmi_ci_low']):+.2f}, {float(cell['vs_lmi_ci_high']):+.2f}]"
+    )
+    assert "| **ppo** | " in md and text in md and "## Remarks\n\nNone." in md
+    # the reference trials ran once, without training: no model, one evaluate command
+    ref_id = trial_of(res, "reference", "paper")
+    assert not (out / "trials" / ref_id / "train").exists()
+    assert (out / "trials" / ref_id / "commands.txt").read_text().count("coalenv ") == 1
+
+
+def test_the_tiny_suite_resumes_without_ray_and_is_not_overwritten(tiny_suite, tmp_path, monkeypatch):
+    spec, res, out = tiny_suite
+    copy_ = tmp_path / "sw"
+    shutil.copytree(out, copy_)
+    with pytest.raises(FileExistsError, match="continue it with --resume"):
+        sw.run_sweep(spec, copy_, log=lambda s: None)
+
+    def no_ray(*a, **k):
+        raise AssertionError("Ray was started with nothing to run")
+
+    monkeypatch.setattr(sw.engine, "ray_session", no_ray)
+    again = sw.run_sweep(spec, copy_, resume=True, log=lambda s: None)
+    assert again.ran == [] and (copy_ / "suite.md").read_text() == (out / "suite.md").read_text()
+    # the shipped script on the same folder: nothing to run, the table copied with its command
+    p = tmp_path / "tiny.yml"
+    p.write_text(yaml.safe_dump(spec, sort_keys=False))
+    results = tmp_path / "results" / "suite.md"
+    results.parent.mkdir()
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "suite.py"), "--spec", str(p), "--out", str(copy_), "--resume"]
+    proc = subprocess.run([*cmd, "--results", str(results)], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    text = results.read_text()
+    assert "`python benchmarks/suite.py --spec" in text and "10 trials, 0 run by this call" in text
+    body = (out / "suite.md").read_text().split("\n", 2)[2]  # past the title
+    assert text.endswith(body)
+
+
+def test_a_failed_reference_and_unpaired_episodes_are_shown_n_a(tiny_suite, tmp_path):
+    spec, res, out = tiny_suite
+    copy_ = tmp_path / "sw"
+    shutil.copytree(out, copy_)
+    results = copy.deepcopy(res.results)
+    bounds = trial_of(res, "bounds", "costly")
+    error = "ConfigError: policies: hindsight: the bound does not describe this env's episodes"
+    results[bounds].update(status="failed", metrics=None, error=error)
+    # a learner trial whose LMI switcher ran on other episodes
+    shielded = trial_of(res, "ppo-shield-0.1", "paper")
+    p = copy_ / "trials" / shielded / "evaluate" / "eval.json"
+    doc = json.loads(p.read_text())
+    doc["policies"]["lmi"]["per_episode"][0]["total"] += 1.0
+    p.write_text(json.dumps(doc))
+    write_suite(sw.load_sweep(spec), results, copy_)
+    table = read_suite_csv(copy_ / "suite.csv")
+    for name in ("hindsight", "hindsight:paper"):
+        r = table[(name, "costly")]
+        assert r["vs_lmi_pct"] == "" and r["remark"] == f"failed: {error}"
+        assert table[(name, "paper")]["vs_lmi_pct"] != ""
+    assert table[("ppo", "costly")]["vs_lmi_pct"] != "" and table[("ppo", "costly")]["regret_pct"] == ""
+    assert table[("ppo-shield-0.1", "paper")]["vs_lmi_pct"] == ""
+    assert "not paired" in table[("ppo-shield-0.1", "paper")]["remark"]
+    md = (copy_ / "suite.md").read_text()
+    assert f"n/a (failed: {error})" in md and f"n/a (trial {bounds} failed: {error})" in md

@@ -36,7 +36,7 @@ from coalenv.config import PlatoonConfig
 from coalenv.errors import ConfigError
 from coalenv.validate import integer, plain, shown
 
-from ..common import ALGOS, MULTI_AGENT_ID, RunConfig, check_env_id, split_env_id
+from ..common import ALGOS, MULTI_AGENT_ID, RunConfig, check_env_id, check_scenario, split_env_id
 from ..hyperparameters import MAX_ENVS, check_hyperparams
 
 #: Top-level keys of a spec.
@@ -101,6 +101,9 @@ SHORT = {
     "variant": "",
     "shield_budget": "B",
 }
+#: Keys of a variant beside the trial keys: ``only`` (grid variables mapped to the values the variant
+#: is crossed with) and ``note`` (a line that the suite table prints about the variant).
+VARIANT_KEYS = ("only", "note")
 #: Variables whose values are names (a search draws them with ``choice`` only).
 NAME_VARS = ("algo", "env_id", "scenario", "variant")
 #: Tag of the random stream of a search: SeedSequence([SEARCH_TAG, search.seed]).
@@ -365,9 +368,11 @@ def _check_variants(src: str, variants: Any, grid: Mapping[str, Any], space: Map
     for name, over in variants.items():
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name):
             raise ConfigError(f"{src}: variants: a name is letters, digits, '.', '_' or '-' but found {name!r}")
-        over = _check_keys(src, ("variants", name), over, (*TRIAL_KEYS, "only"))
+        over = _check_keys(src, ("variants", name), over, (*TRIAL_KEYS, *VARIANT_KEYS))
         if "only" in over:
             over["only"] = _check_only(src, name, over["only"], grid)
+        if "note" in over and not isinstance(over["note"], str):
+            raise ConfigError(f"{src}: variants.{name}.note: expected a line of text but found {over['note']!r}")
         for key in over:
             if key in grid or key in space:
                 where = "grid" if key in grid else "search.space"
@@ -386,7 +391,8 @@ def _check_variants(src: str, variants: Any, grid: Mapping[str, Any], space: Map
 
 
 def _check_only(src: str, name: str, only: Any, grid: Mapping[str, Any]) -> dict[str, list]:
-    """A variant's ``only``: grid variables mapped to the values the variant is crossed with."""
+    """A variant's ``only``: grid variables mapped to the values the variant is crossed with (a
+    scenario's name, or one of the grid's values)."""
     where = f"variants.{name}.only"
     only = _check_keys(src, ("variants", name, "only"), only, [v for v in grid if v != "variant"])
     if not only:
@@ -395,7 +401,12 @@ def _check_only(src: str, name: str, only: Any, grid: Mapping[str, Any]) -> dict
         if not isinstance(values, (list, tuple)) or not values:
             raise ConfigError(f"{src}: {where}.{var}: expected a non-empty list of values but found {values!r}")
         for v in values:
-            if v not in grid[var]:
+            if var == "scenario":  # any scenario's name: the grid may sweep some of them
+                try:
+                    check_scenario(v)
+                except ConfigError as exc:
+                    raise type(exc)(f"{src}: {where}.{var}: {exc}") from None
+            elif v not in grid[var]:
                 raise ConfigError(f"{src}: {where}.{var}: {v!r} is not one of grid.{var}'s values {grid[var]}")
     return {var: list(values) for var, values in only.items()}
 
@@ -418,8 +429,8 @@ def _with_variant(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str,
     ``hyperparams`` per algorithm, every other key replaced."""
     t = dict(base)
     for k, v in over.items():
-        if k == "only":
-            continue  # which trials the variant has, not what they are
+        if k in VARIANT_KEYS:
+            continue  # which trials the variant has, or a remark: not what they are
         if k in ("platoon", "env") and isinstance(v, Mapping) and isinstance(t.get(k), Mapping):
             t[k] = {**t[k], **v}
         elif k == "hyperparams" and isinstance(v, Mapping) and isinstance(t.get(k), Mapping):

@@ -142,14 +142,14 @@ def suite_table(sweep: Sweep, results: Mapping[str, Mapping[str, Any]], out: Pat
     for v in variants:
         trials = [t for t in sweep.trials if t.variant == v]
         if all(t.trains for t in trials):
-            rows.append(_learner_row(str(v), trials, scenarios, refs, results, docs))
+            rows.append(_learner_row(str(v), trials, scenarios, refs, results, docs, _absent(sweep, v)))
     seen = set()
     for v in variants:
         trials = [t for t in sweep.trials if t.variant == v and not t.trains]
         for name in dict.fromkeys(p for t in trials for p in t.policies):
             if name not in seen:
                 seen.add(name)
-                rows.append(_reference_row(name, sweep, scenarios, refs, results, docs))
+                rows.append(_reference_row(name, sweep, scenarios, refs, results, docs, _absent(sweep, v)))
     return {
         "name": sweep.name,
         "scenarios": scenarios,
@@ -158,7 +158,16 @@ def suite_table(sweep: Sweep, results: Mapping[str, Mapping[str, Any]], out: Pat
         "bound_mean": {sc: None if refs[sc].bound is None else float(refs[sc].bound.mean()) for sc in scenarios},
         "bound_reason": {sc: refs[sc].bound_reason for sc in scenarios},
         "rows": rows,
+        "notes": {v: o["note"] for v, o in sweep.variants.items() if o.get("note") and v in variants},
     }
+
+
+def _absent(sweep: Sweep, variant: str | None) -> str:
+    """Why a variant has no trial on a scenario: its ``note``, else that its ``only`` leaves it out."""
+    over = sweep.variants.get(variant) or {}
+    if over.get("note"):
+        return f"not run: {over['note']}"
+    return f"not run: variants.{variant}.only" if over.get("only") else "not in the sweep"
 
 
 def _reference(sc: str, sweep: Sweep, results, docs) -> _Scenario:
@@ -202,13 +211,13 @@ def _cell(costs: np.ndarray, ref: _Scenario) -> Cell:
     return cell
 
 
-def _learner_row(name, trials: list[Trial], scenarios, refs, results, docs) -> Row:
+def _learner_row(name, trials: list[Trial], scenarios, refs, results, docs, absent: str) -> Row:
     cells = {}
     for sc in scenarios:
         mine = [t for t in trials if t.scenario == sc]
         ref = refs[sc]
         if not mine:
-            cells[sc] = Cell(reason="not in the sweep")
+            cells[sc] = Cell(reason=absent)
             continue
         if ref.lmi is None:
             cells[sc] = Cell(planned=len(mine), reason=ref.reason)
@@ -238,13 +247,13 @@ def _learner_row(name, trials: list[Trial], scenarios, refs, results, docs) -> R
     return Row(name, "learner", cells)
 
 
-def _reference_row(name: str, sweep: Sweep, scenarios, refs, results, docs) -> Row:
+def _reference_row(name: str, sweep: Sweep, scenarios, refs, results, docs, absent: str) -> Row:
     cells = {}
     for sc in scenarios:
         ref = refs[sc]
         trials = [t for t in sweep.trials if t.scenario == sc and not t.trains and name in t.policies]
         if not trials:
-            cells[sc] = Cell(reason="not evaluated on this scenario")
+            cells[sc] = Cell(reason=absent)
             continue
         done = next((t for t in trials if docs[t.id] is not None), None)
         if done is None:
@@ -293,17 +302,22 @@ def markdown_suite(table: Mapping[str, Any], header: str = "") -> str:
         f"(`{BOUND}`: the cheapest schedule of each episode in hindsight; mean cost minus its proven "
         "lower bound, in % of the bound). Negative: cheaper than the LMI switcher.",
         "",
-        f"- Learner rows (one per training variant) combine their seeds (up to {n_seeds}): the cell is the mean "
-        "over seeds and episodes of the paired difference (= the mean of the seeds' own paired means); "
-        "its interval counts both the seeds and the episodes: variance of the mean = var(seed means)/S "
-        "+ var(episode means)/E, Welch–Satterthwaite degrees of freedom (conservative; with one seed it "
-        "is the paired t-interval over the episodes, as `coalenv evaluate` reports).",
+        f"- Learner rows (**bold**, one per training variant) combine their seeds ({n_seeds} per scenario): "
+        "the cell is the mean over seeds and episodes of the paired difference (= the mean of the seeds' "
+        "own paired means, listed per seed below); its interval counts both the seeds and the episodes: "
+        "variance of the mean = var(seed means)/S + var(episode means)/E, t quantile with min(S, E) - 1 "
+        "degrees of freedom (conservative; with one seed it is the paired t-interval over the episodes "
+        "that `coalenv evaluate` reports). A cell with fewer seeds than planned says so.",
         "- Reference rows are evaluated once per scenario (`algo: none` trials: no training, no seed): "
         "the paired t-interval over the episodes.",
         f"- `{LMI}` is the LMI switcher with `worst_case=auto` (the paper's box up to N = 6, the "
-        "ellipsoid above); `lmi:box` and `lmi:ellipsoid` fix the worst case.",
+        "ellipsoid above); `lmi:box` and `lmi:ellipsoid` fix the worst case; `centralized`: every link "
+        "on; `decentralized`: no link; `random`: a random topology each period; `oracle`: the depth-1 "
+        "lookahead on the true state; `hindsight:paper`: the cheapest schedule that keeps the paper's "
+        "certificate at every decision.",
         "- `n/a (reason)`: no number, and why (a failed trial, a bound that cannot be computed, "
-        "episodes that are not paired).",
+        "episodes that are not paired, a variant not run on the scenario).",
+        *[f"- `{v}`: {note}" for v, note in table.get("notes", {}).items()],
         "",
     ]
     head = ["policy", *scs]

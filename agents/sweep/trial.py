@@ -125,7 +125,8 @@ def train_and_evaluate(trial: Trial, folder: Path) -> dict[str, Any]:
     metrics["vs_lmi"] = entry["vs_lmi"]["relative"]
     metrics["vs_lmi_mean"] = entry["vs_lmi"]["mean"]
     metrics["vs_lmi_ci95"] = entry["vs_lmi"]["ci95"]
-    metrics["baselines"] = {n: e["total"]["mean"] for n, e in doc["policies"].items() if n != label}
+    # every other policy's mean total cost (a trial that trains nothing: every policy's, its own first)
+    metrics["baselines"] = {n: e["total"]["mean"] for n, e in doc["policies"].items() if n != label or not trial.trains}
     metrics["episodes"] = doc["episodes"]
     return {"metrics": metrics, "timings": {"design_s": t_design, "train_s": t1 - t0 - t_design, "eval_s": t2 - t1}}
 

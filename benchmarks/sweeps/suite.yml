@@ -3,40 +3,62 @@
 # episodes per scenario (paired). One sweep; the table is OUT/suite.md (policies x scenarios).
 #   python benchmarks/suite.py [--quick] [--workers 2]        (writes benchmarks/results/suite.md)
 #   coalenv sweep benchmarks/sweeps/suite.yml --workers 2 [--quick] [--resume]
+# Sized for <= 3 h on 2 cores with 2 Ray workers (about 2.4 h of trials by the single-run rates in
+# docs/choices.md, "The scenario suite"): the noisy and brake scenarios step the plant one 10 ms
+# step at a time (the closed-form period jump needs an undisturbed loop), 5 to 8 times slower.
 name: suite
 trial:
-  timesteps: 100000        # env steps (decisions) of training per trial; the variants set their own
+  timesteps: 60000         # env steps (decisions) of training per trial; mappo sets its own
   eval_episodes: 100       # held-out initial conditions per scenario (the same for every policy)
   eval_seed: 0
-  eval_freq: 50000         # the validation callback (20 episodes) every 50k steps
+  eval_freq: 50000         # the validation callback (20 episodes) at 50k steps
   checkpoint_freq: 50000
   policies: [lmi]          # beside each trained model: the reference of the paired difference
   plots: false             # the suite writes one plot per scenario (OUT/suite/SCENARIO.png)
 variants:
   ppo: {algo: ppo}
   dqn: {algo: dqn}
-  # one policy shared by every car; its steps are car-steps (N per decision)
-  mappo: {algo: ppo, env_id: coalenv/PlatoonMA-v1, timesteps: 400000}
-  ppo-shield-0: {algo: ppo, env_id: coalenv/PlatoonShielded-v0, shield_budget: 0.0}
-  ppo-shield-0.1: {algo: ppo, env_id: coalenv/PlatoonShielded-v0, shield_budget: 0.1}
+  mappo:                   # one policy shared by every car; its steps are car-steps (N per decision)
+    algo: ppo
+    env_id: coalenv/PlatoonMA-v1
+    timesteps: 240000
+  ppo-shield-0:
+    algo: ppo
+    env_id: coalenv/PlatoonShielded-v0
+    shield_budget: 0.0
+    only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, longlink8, costly]}
+    note: "not on chain6: the shield evaluates r with the box worst case at N = 6, 9 env steps/s (3 h a trial)"
+  ppo-shield-0.1:
+    algo: ppo
+    env_id: coalenv/PlatoonShielded-v0
+    shield_budget: 0.1
+    only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, longlink8, costly]}
+    note: "not on chain6: the shield evaluates r with the box worst case at N = 6, 9 env steps/s (3 h a trial)"
   # the reference policies: evaluated once per scenario (algo none: no training, no seed)
-  reference: {algo: none, policies: [lmi:box, lmi:ellipsoid, centralized, decentralized, random]}
-  # the depth-1 lookahead oracle tries every topology each period and follows the LMI switcher:
-  # minutes per episode at N = 6 (32 topologies) and beyond at N = 8 (256), so N = 4 only
+  reference: {algo: none, policies: [lmi:ellipsoid, centralized, decentralized, random]}
+  lmi-box:
+    algo: none
+    policies: [lmi:box]
+    only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, chain6, costly]}
+    note: "not on longlink8: the box worst case is exact up to N = 6 only (2^(3N) vertices)"
   oracle:
     algo: none
     policies: [oracle]
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, costly]}
-  # the exact bounds: the cheapest schedule of each episode in hindsight, free and certified
-  bounds: {algo: none, policies: [hindsight, hindsight:paper]}
+    note: "N = 4 only: the depth-1 oracle tries every topology each period, then follows the LMI switcher (minutes an episode at N = 6)"
+  bounds:                  # the exact bounds: the cheapest schedule of each episode in hindsight
+    algo: none
+    policies: [hindsight, hindsight:paper]
+    only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, chain6, costly]}
+    note: "not on longlink8: one episode's free bound took more than 6.7 CPU-minutes (not finished)"
 grid:
   scenario: [paper, noisy, brake, lossy, bursty, hetero, chain6, longlink8, costly]
-  variant: [ppo, dqn, mappo, ppo-shield-0, ppo-shield-0.1, reference, oracle, bounds]
+  variant: [ppo, dqn, mappo, ppo-shield-0, ppo-shield-0.1, reference, lmi-box, oracle, bounds]
   seed: [0, 1, 2]
 # coalenv sweep benchmarks/sweeps/suite.yml --quick: the same study, small (one seed, short
 # training, 10 episodes per scenario); the `quick` section is merged over the spec
 quick:
-  trial: {timesteps: 4096, eval_episodes: 10}
+  trial: {timesteps: 2048, eval_episodes: 10}
   variants:
-    mappo: {timesteps: 16384}
+    mappo: {timesteps: 8192}
   grid: {seed: [0]}
