@@ -182,25 +182,28 @@ def hindsight_certificate(name: str) -> str | float | None | bool:
 
 
 def make_runner(name: str, run: RunConfig, seed: int) -> PolicyRunner | HindsightRunner:
-    """A built-in policy by name, a hindsight reference row, or a trained model by its path."""
+    """A built-in policy by name, a hindsight reference row, or a trained model by its path.
+
+    The built-in policies and the hindsight rows run in the plain single-agent env of ``run``'s
+    platoon and options, whatever ``run``'s env (a shield is a trained model's, not theirs); a
+    trained model runs in the env it was trained in (`load_model_runner`)."""
     from baselines import FixedTopology, LMISwitcher, LookaheadOracle, RandomTopology
 
+    plain = RunConfig("coalenv/Platoon-v0", run.platoon, run.env, scenario=run.scenario)
     cert = hindsight_certificate(name)
     if cert is not False:
-        # the env without a shield, whatever the run's: the schedule is replayed as it is
-        plain = RunConfig("coalenv/Platoon-v0", run.platoon, run.env, scenario=run.scenario)
         return HindsightRunner(name, cert, plain.make_env())
 
     m = re.fullmatch(r"oracle:(\d+)", name)
     if m:  # a deeper lookahead: oracle:D tries every sequence of D topologies
-        env = run.make_env(observe="true")
+        env = plain.make_env(observe="true")
         return PolicyRunner(name, LookaheadOracle.from_env(env, depth=int(m.group(1))), env)
     m = re.fullmatch(r"lmi:(box|ellipsoid)", name)
     if m:  # the LMI switcher with an explicit worst-case method
-        env = run.make_env()
+        env = plain.make_env()
         return PolicyRunner(name, LMISwitcher.from_env(env, worst_case=m.group(1)), env)
     if name in BUILTIN:
-        env = run.make_env(observe="true") if name == "oracle" else run.make_env()
+        env = plain.make_env(observe="true") if name == "oracle" else plain.make_env()
         policy = {
             "lmi": lambda: LMISwitcher.from_env(env),
             "centralized": lambda: FixedTopology.from_env(env, "centralized"),

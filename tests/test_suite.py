@@ -92,6 +92,18 @@ def test_held_out_episodes_are_the_scenarios_whatever_the_env_id():
     ]
 
 
+def test_built_in_policies_run_without_the_runs_shield():
+    shielded = RunConfig(SHIELDED_ID, scenario="lossy", shield_budget=0.0)
+    a = evaluate(["decentralized", "random"], shielded, episodes=3)["policies"]
+    b = evaluate(["decentralized", "random"], RunConfig(scenario="lossy"), episodes=3)["policies"]
+    for name in ("decentralized", "random"):
+        assert [e["total"] for e in a[name]["per_episode"]] == [e["total"] for e in b[name]["per_episode"]]
+    # behind the shield no-links is refused at the first decision (every link is on at reset)
+    env = shielded.make_env()
+    env.reset(seed=0)
+    assert env.step(0)[4]["shielded"]
+
+
 def test_bad_scenarios_are_errors_that_name_the_field(tmp_path, capsys):
     with pytest.raises(UnknownScenarioError, match=r"^scenario: unknown name 'hetro'; valid names are \['paper'"):
         RunConfig.from_mapping({"scenario": "hetro"})
@@ -172,7 +184,8 @@ def test_the_suite_spec_expands_every_trial_with_its_variant():
         t = by[(v, "lossy")][0]
         assert t.env_id == SHIELDED_ID and t.run["shield_budget"] == budget and t.run["env"]["link_loss"] == 0.2
     assert by[("dqn", "paper")][0].algo == "dqn" and by[("ppo", "paper")][0].timesteps == 60000
-    assert by[("bounds", "paper")][0].policies == ("lmi", "hindsight", "hindsight:paper")
+    assert by[("bounds", "paper")][0].policies == ("hindsight", "hindsight:paper", "decentralized")
+    assert by[("ppo", "chain6")][0].policies == ("decentralized",) and not by[("ppo", "chain6")][0].lmi_reference
     assert by[("reference", "longlink8")][0].policies == (
         "lmi",
         "lmi:ellipsoid",
@@ -460,11 +473,16 @@ def test_a_failed_reference_and_unpaired_episodes_are_shown_n_a(tiny_suite, tmp_
     bounds = trial_of(res, "bounds", "costly")
     error = "ConfigError: policies: hindsight: the bound does not describe this env's episodes"
     results[bounds].update(status="failed", metrics=None, error=error)
-    # a learner trial whose LMI switcher ran on other episodes
+    # a learner trial whose witness of the pairing ran on other episodes, and one without a witness
     shielded = trial_of(res, "ppo-shield-0.1", "paper")
     p = copy_ / "trials" / shielded / "evaluate" / "eval.json"
     doc = json.loads(p.read_text())
-    doc["policies"]["lmi"]["per_episode"][0]["total"] += 1.0
+    doc["policies"]["decentralized"]["per_episode"][0]["total"] += 1.0
+    p.write_text(json.dumps(doc))
+    alone = trial_of(res, "ppo", "costly")
+    p = copy_ / "trials" / alone / "evaluate" / "eval.json"
+    doc = json.loads(p.read_text())
+    del doc["policies"]["decentralized"]
     p.write_text(json.dumps(doc))
     write_suite(sw.load_sweep(spec), results, copy_)
     table = read_suite_csv(copy_ / "suite.csv")
@@ -472,8 +490,25 @@ def test_a_failed_reference_and_unpaired_episodes_are_shown_n_a(tiny_suite, tmp_
         r = table[(name, "costly")]
         assert r["vs_lmi_pct"] == "" and r["remark"] == f"failed: {error}"
         assert table[(name, "paper")]["vs_lmi_pct"] != ""
-    assert table[("ppo", "costly")]["vs_lmi_pct"] != "" and table[("ppo", "costly")]["regret_pct"] == ""
+    assert (
+        table[("ppo-shield-0.1", "costly")]["vs_lmi_pct"] != ""
+        and table[("ppo-shield-0.1", "costly")]["regret_pct"] == ""
+    )
     assert table[("ppo-shield-0.1", "paper")]["vs_lmi_pct"] == ""
-    assert "not paired" in table[("ppo-shield-0.1", "paper")]["remark"]
+    assert table[("ppo-shield-0.1", "paper")]["remark"] == (
+        "seed 0: not paired: decentralized costs otherwise per episode than in the reference trial"
+    )
+    assert table[("ppo", "costly")]["vs_lmi_pct"] == "" and "no policy in common" in table[("ppo", "costly")]["remark"]
+    assert table[("ppo", "paper")]["vs_lmi_pct"] != "" and table[("ppo", "paper")]["remark"] == ""
     md = (copy_ / "suite.md").read_text()
-    assert f"n/a (failed: {error})" in md and f"n/a (trial {bounds} failed: {error})" in md
+    # the cells name their reason, each reason is written out once below the table
+    assert "| free bound `hindsight`: mean lower bound | 13" in md and " | n/a (failed, R1) |" in md
+    assert f"- **R1** (the bound on costly): trial {bounds} failed: {error}" in md
+    assert (
+        "| **ppo** | +" in md
+        and "| n/a (not paired, R2) |" in md
+        and "| **ppo-shield-0.1** | n/a (not paired, R3) |" in md
+    )
+    assert "- **R2** (ppo on costly): seed 0: no policy in common with the scenario's reference trial" in md
+    assert "| `hindsight` | -" in md and " | n/a (failed, R4) |" in md
+    assert f"- **R4** (hindsight on costly, hindsight:paper on costly): failed: {error}" in md

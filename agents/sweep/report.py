@@ -14,8 +14,12 @@ from coalenv.atomic import save_figure, write_csv, write_text
 from .spec import Sweep, Trial, format_value
 
 
-def _mean_std(xs: list[float]) -> tuple[float, float | None]:
-    a = np.asarray(xs, dtype=float)
+def _mean_std(xs: list[float | None]) -> tuple[float | None, float | None]:
+    """Mean and std (ddof 1) of the values that are there (a trial without the LMI switcher has
+    no ``vs_lmi``); None without any."""
+    a = np.asarray([x for x in xs if x is not None], dtype=float)
+    if a.size == 0:
+        return None, None
     return float(a.mean()), (float(a.std(ddof=1)) if a.size > 1 else None)
 
 
@@ -48,7 +52,7 @@ def group_table(sweep: Sweep, results: Mapping[str, dict[str, Any]]) -> list[dic
                 row[m], row[m + "_std"] = _mean_std([r["metrics"][m] for r in ok])
             else:
                 row[m] = row[m + "_std"] = None
-        row["lmi_total"] = _mean_std([r["metrics"]["baselines"]["lmi"] for r in ok])[0] if ok else None
+        row["lmi_total"] = _mean_std([r["metrics"]["baselines"].get("lmi") for r in ok])[0] if ok else None
         row["train_s"] = _mean_std([sum(x.get("train_s", 0) for x in r["timings"]) for r in ok])[0] if ok else None
         rows.append(row)
     return rows

@@ -58,6 +58,7 @@ TRIAL_KEYS = (
     "eval_freq",
     "checkpoint_freq",
     "policies",
+    "lmi_reference",
     "plots",
     "platoon",
     "env",
@@ -120,6 +121,7 @@ DEFAULT_TRIAL: dict[str, Any] = {
     "eval_freq": 20_000,
     "checkpoint_freq": 20_000,
     "policies": ["lmi"],
+    "lmi_reference": True,  # the LMI switcher scored in every trial (the reference of its paired difference)
     "plots": True,
     "platoon": {},
     "env": {},
@@ -155,6 +157,9 @@ class Trial:
     """`RunConfig.to_dict()` of the trial's scenario, platoon and env options."""
     variant: str | None = None
     """The name of the spec's variant the trial belongs to (None: the spec has none)."""
+    lmi_reference: bool = True
+    """Whether the LMI switcher is scored beside the policies, as the reference of the trial's
+    paired difference (``vs_lmi``); false where one reference trial per setting scores it."""
 
     def run_config(self) -> RunConfig:
         return RunConfig.from_mapping(self.run)
@@ -177,6 +182,8 @@ class Trial:
         d["policies"] = list(self.policies)
         if d["variant"] is None:
             d.pop("variant")
+        if d["lmi_reference"]:
+            d.pop("lmi_reference")
         if d["run"].get("scenario") == "paper":
             d["run"] = {k: v for k, v in d["run"].items() if k != "scenario"}
         return d
@@ -619,7 +626,11 @@ def _trial_fields(
     t["eval_seed"] = _int(here, ("eval_seed",), t["eval_seed"], 0)
     if not isinstance(t["plots"], bool):
         raise ConfigError(f"{here}: plots: expected true or false but found {t['plots']!r}")
-    policies = _check_policies(here, t["policies"])
+    if not isinstance(t["lmi_reference"], bool):
+        raise ConfigError(f"{here}: lmi_reference: expected true or false but found {t['lmi_reference']!r}")
+    policies = _check_policies(here, t["policies"], t["lmi_reference"])
+    if not trains and not policies:
+        raise ConfigError(f"{here}: policies: a trial that trains nothing evaluates at least one policy")
     hp = t["hyperparams"]
     if hp is not None:
         hp = _check_keys(src, ("trial", "hyperparams"), hp, ALGOS)
@@ -649,10 +660,11 @@ def _trial_fields(
         "policies": policies,
         "run": run.to_dict(),
         "variant": variant,
+        "lmi_reference": t["lmi_reference"],
     }
 
 
-def _check_policies(here: str, policies: Any) -> tuple[str, ...]:
+def _check_policies(here: str, policies: Any, lmi_reference: bool = True) -> tuple[str, ...]:
     from ..evaluate import BUILTIN, hindsight_certificate
 
     if not isinstance(policies, list) or not all(isinstance(p, str) for p in policies):
@@ -670,7 +682,9 @@ def _check_policies(here: str, policies: Any) -> tuple[str, ...]:
             raise ConfigError(
                 f"{here}: policies: unknown policy {p!r}{hint} Valid: {named}, oracle:DEPTH or hindsight:B"
             )
-    # the LMI switcher is always scored: it is the reference of the paired difference
+    # the LMI switcher is scored first unless the spec says otherwise: the reference of the paired difference
+    if not lmi_reference:
+        return tuple(dict.fromkeys(policies))
     return ("lmi", *dict.fromkeys(p for p in policies if p != "lmi"))
 
 

@@ -7,9 +7,12 @@ mean cost, with a 95 % interval, paired over the same held-out episodes, and the
 the free bound (``hindsight``'s proven lower bound, in % of it). Everything is read back from the
 trial folders (``trials/ID/evaluate/eval.json``): the per-episode costs of every policy.
 
-The pairing is checked, not assumed: every trial of a scenario scores the LMI switcher, and its
-per-episode costs must be those of the scenario's reference trial (same initial conditions, same
-disturbance seeds); a trial whose are not is shown ``n/a``. A reference trial that failed (a bound
+The pairing is checked, not assumed: the LMI switcher's per-episode costs come from the
+scenario's reference trial (its first ``algo: none`` trial that scores it), and every other trial
+must give the very per-episode costs of the reference trial for the policies the two have in
+common (a cheap fixed policy such as ``decentralized`` is enough: its costs depend on the initial
+conditions and the disturbance seeds alone); a trial whose do not, or that has none in common, is
+shown ``n/a``. A reference trial that failed (a bound
 that cannot be computed on a scenario, say) shows ``n/a`` with its error. How the seeds are
 combined and why: `combined_interval` and docs/choices.md ("The scenario suite").
 """
@@ -122,10 +125,22 @@ class _Scenario:
     """What a scenario's cells are measured against."""
 
     lmi: np.ndarray | None = None
-    lmi_from: str | None = None
+    doc: dict[str, Any] | None = None
+    """The reference trial's evaluation (its LMI switcher's costs are ``lmi``)."""
     bound: np.ndarray | None = None
     bound_reason: str | None = None
     reason: str | None = None
+
+    def unpaired(self, doc: Mapping[str, Any], own: str | None = None) -> str | None:
+        """Why ``doc`` is not paired with the reference trial (None: it is): the policies the two
+        have in common (``own``, the trial's own model, aside) must cost the same per episode."""
+        common = [p for p in doc["policies"] if p != own and p in self.doc["policies"]]
+        if not common:
+            return "no policy in common with the scenario's reference trial to check the pairing"
+        bad = [p for p in common if not _paired(_totals(doc, p), _totals(self.doc, p))]
+        if bad:
+            return f"not paired: {bad[0]} costs otherwise per episode than in the reference trial"
+        return None
 
 
 def suite_table(sweep: Sweep, results: Mapping[str, Mapping[str, Any]], out: Path) -> dict[str, Any]:
@@ -180,14 +195,15 @@ def _reference(sc: str, sweep: Sweep, results, docs) -> _Scenario:
     if src is None:
         ref.reason = "no trial of the scenario finished"
         return ref
-    ref.lmi, ref.lmi_from = _totals(docs[src.id], LMI), src.id
+    ref.lmi, ref.doc = _totals(docs[src.id], LMI), docs[src.id]
     with_bound = [t for t in trials if BOUND in t.policies]
     done = next((t for t in with_bound if docs[t.id] is not None), None)
     if done is not None:
-        if _paired(_totals(docs[done.id], LMI), ref.lmi):
+        why = ref.unpaired(docs[done.id])
+        if why is None:
             ref.bound = _totals(docs[done.id], BOUND, "lower_bound")
         else:
-            ref.bound_reason = f"the bound's trial {done.id} has other episodes than the reference"
+            ref.bound_reason = f"trial {done.id}: {why}"
     elif with_bound:
         r = results[with_bound[0].id]
         ref.bound_reason = f"trial {with_bound[0].id} {r['status']}: {_first_line(r.get('error'))}"
@@ -229,10 +245,11 @@ def _learner_row(name, trials: list[Trial], scenarios, refs, results, docs, abse
                 r = results.get(t.id) or {}
                 why.append(f"seed {t.seed} {r.get('status', 'not run')}: {_first_line(r.get('error'))}")
                 continue
-            if not _paired(_totals(doc, LMI), ref.lmi):
-                why.append(f"seed {t.seed}: its LMI switcher's episodes differ from the reference's (not paired)")
-                continue
             model = next(iter(doc["policies"]))  # the trained model comes first
+            unpaired = ref.unpaired(doc, model)
+            if unpaired is not None:
+                why.append(f"seed {t.seed}: {unpaired}")
+                continue
             costs.append(_totals(doc, model))
             seeds.append(t.seed)
         if not costs:
@@ -261,8 +278,9 @@ def _reference_row(name: str, sweep: Sweep, scenarios, refs, results, docs, abse
             cells[sc] = Cell(planned=1, reason=f"{r.get('status', 'not run')}: {_first_line(r.get('error'))}")
             continue
         doc = docs[done.id]
-        if ref.lmi is None or not _paired(_totals(doc, LMI), ref.lmi):
-            cells[sc] = Cell(planned=1, reason="its episodes differ from the reference's (not paired)")
+        unpaired = ref.reason if ref.lmi is None else ref.unpaired(doc)
+        if unpaired is not None:
+            cells[sc] = Cell(planned=1, reason=unpaired)
             continue
         cell = _cell(_totals(doc, name)[None, :], ref)
         cell.planned = 1
@@ -277,13 +295,24 @@ def _pct(x: float | None, fmt: str = "+.2f") -> str:
     return "-" if x is None else format(x, fmt)
 
 
-def cell_text(c: Cell) -> str:
-    """``vs LMI [95 % CI] / regret`` (all in %), or ``n/a (reason)``."""
+def reason_kind(reason: str) -> str:
+    """The word a table cell shows for ``reason``: not run, not paired, failed or n/a."""
+    if reason.startswith("not run") or reason == "not in the sweep":
+        return "not run"
+    if "not paired" in reason or "no policy in common" in reason:
+        return "not paired"
+    return "failed" if "failed" in reason or "not run" in reason or "finished" in reason else "n/a"
+
+
+def cell_text(c: Cell, label: str | None = None) -> str:
+    """``vs LMI [95 % CI] / regret`` (all in %), or ``n/a (kind, label)``: ``label`` names the
+    cell's reason in the remarks below the table (the reason itself when None)."""
+    why = c.reason if label is None else label
     if c.vs_lmi is None:
-        return f"n/a ({c.reason})" if c.reason else "n/a"
+        return f"n/a ({reason_kind(c.reason)}, {why})" if c.reason else "n/a"
     ci = "" if c.ci is None else f" [{c.ci[0]:+.2f}, {c.ci[1]:+.2f}]"
     reg = "n/a" if c.regret is None else f"{c.regret:+.2f}"
-    seeds = f" ({len(c.seeds)}/{c.planned} seeds)" if c.seeds and len(c.seeds) < c.planned else ""
+    seeds = f" ({len(c.seeds)}/{c.planned} seeds, {why})" if c.seeds and len(c.seeds) < c.planned else ""
     return f"{c.vs_lmi:+.2f}{ci} / {reg}{seeds}"
 
 
@@ -326,24 +355,35 @@ def markdown_suite(table: Mapping[str, Any], header: str = "") -> str:
     lines.append("| held-out episodes | " + " | ".join(eps) + " |")
     lmi = ["-" if table["lmi_mean"][sc] is None else f"{table['lmi_mean'][sc]:.1f}" for sc in scs]
     lines.append("| LMI switcher: mean total cost | " + " | ".join(lmi) + " |")
+    labels: dict[str, str] = {}  # each distinct reason once, as R1, R2, ... below the table
+    where: dict[str, list[str]] = {}
+
+    def label(reason: str, what: str) -> str:
+        where.setdefault(reason, []).append(what)
+        return labels.setdefault(reason, f"R{len(labels) + 1}")
+
+    means, why = table["bound_mean"], table["bound_reason"]
     bound = [
-        f"{table['bound_mean'][sc]:.1f}"
-        if table["bound_mean"][sc] is not None
-        else f"n/a ({table['bound_reason'][sc]})"
+        f"{means[sc]:.1f}"
+        if means[sc] is not None
+        else f"n/a ({reason_kind(why[sc])}, {label(why[sc], f'the bound on {sc}')})"
         for sc in scs
     ]
     lines.append(f"| free bound `{BOUND}`: mean lower bound | " + " | ".join(bound) + " |")
     for r in rows:
-        label = f"**{r.name}**" if r.kind == "learner" else f"`{r.name}`"
-        lines.append(f"| {label} | " + " | ".join(cell_text(r.cells[sc]) for sc in scs) + " |")
-    remarks = [(r.name, sc, r.cells[sc].reason) for r in rows for sc in scs if r.cells[sc].reason]
+        name = f"**{r.name}**" if r.kind == "learner" else f"`{r.name}`"
+        cells = []
+        for sc in scs:
+            c = r.cells[sc]
+            cells.append(cell_text(c, label(c.reason, f"{r.name} on {sc}") if c.reason else None))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     if learners:
         lines += ["", "## Learners per seed", "", "Each seed's paired mean against the LMI switcher (%).", ""]
         lines += ["| variant | " + " | ".join(scs) + " |", "|" + "---|" * (len(scs) + 1)]
         for r in learners:
             lines.append(f"| {r.name} | " + " | ".join(_per_seed(r, sc) for sc in scs) + " |")
     lines += ["", "## Remarks", ""]
-    lines += [f"- {name} on {sc}: {why}" for name, sc, why in remarks] or ["None."]
+    lines += [f"- **{labels[r]}** ({', '.join(where[r])}): {r}" for r in labels] or ["None."]
     return "\n".join(lines) + "\n"
 
 

@@ -95,8 +95,8 @@ def _evaluate_command(trial: Trial, policies) -> list[str]:
 def train_and_evaluate(trial: Trial, folder: Path) -> dict[str, Any]:
     """Train and evaluate ``trial`` into ``folder`` by running its two commands (`trial_commands`)
     there; returns the metrics of the trained model (from ``evaluate/eval.json``) and timings.
-    A trial that trains nothing only evaluates; its metrics are its first policy's, the LMI
-    switcher's (every policy's are in ``evaluate/eval.json``)."""
+    A trial that trains nothing only evaluates; its metrics are its first policy's (the LMI
+    switcher's, unless ``lmi_reference`` is false; every policy's are in ``evaluate/eval.json``)."""
     from coalenv.config import DesignOptions
     from coalenv.gains import design_gains
 
@@ -122,9 +122,10 @@ def train_and_evaluate(trial: Trial, folder: Path) -> dict[str, Any]:
     entry = doc["policies"][label]
     metrics: dict[str, Any] = {m: entry[m]["mean"] for m in ("total", "J_x", "J_e", "comm", "links_mean", "switches")}
     metrics["total_std"] = entry["total"]["std"]
-    metrics["vs_lmi"] = entry["vs_lmi"]["relative"]
-    metrics["vs_lmi_mean"] = entry["vs_lmi"]["mean"]
-    metrics["vs_lmi_ci95"] = entry["vs_lmi"]["ci95"]
+    vs = entry.get("vs_lmi") or {}  # none when the trial does not score the LMI switcher
+    metrics["vs_lmi"] = vs.get("relative")
+    metrics["vs_lmi_mean"] = vs.get("mean")
+    metrics["vs_lmi_ci95"] = vs.get("ci95")
     # every other policy's mean total cost (a trial that trains nothing: every policy's, its own first)
     metrics["baselines"] = {n: e["total"]["mean"] for n, e in doc["policies"].items() if n != label or not trial.trains}
     metrics["episodes"] = doc["episodes"]

@@ -13,7 +13,11 @@ trial:
   eval_seed: 0
   eval_freq: 50000         # the validation callback (20 episodes) at 50k steps
   checkpoint_freq: 50000
-  policies: [lmi]          # beside each trained model: the reference of the paired difference
+  # the LMI switcher is scored once per scenario, by the reference trial (at N = 6 its box worst
+  # case takes seconds an episode); every trial scores the no-links policy, microseconds an episode,
+  # whose per-episode costs prove that it ran on the reference trial's episodes (the pairing)
+  lmi_reference: false
+  policies: [decentralized]
   plots: false             # the suite writes one plot per scenario (OUT/suite/SCENARIO.png)
 variants:
   ppo: {algo: ppo}
@@ -35,20 +39,20 @@ variants:
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, longlink8, costly]}
     note: "not on chain6: the shield evaluates r with the box worst case at N = 6, 9 env steps/s (3 h a trial)"
   # the reference policies: evaluated once per scenario (algo none: no training, no seed)
-  reference: {algo: none, policies: [lmi:ellipsoid, centralized, decentralized, random]}
+  reference: {algo: none, lmi_reference: true, policies: [lmi:ellipsoid, centralized, decentralized, random]}
   lmi-box:
     algo: none
-    policies: [lmi:box]
+    policies: [lmi:box, decentralized]
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, chain6, costly]}
     note: "not on longlink8: the box worst case is exact up to N = 6 only (2^(3N) vertices)"
   oracle:
     algo: none
-    policies: [oracle]
+    policies: [oracle, decentralized]
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, costly]}
     note: "N = 4 only: the depth-1 oracle tries every topology each period, then follows the LMI switcher (minutes an episode at N = 6)"
   bounds:                  # the exact bounds: the cheapest schedule of each episode in hindsight
     algo: none
-    policies: [hindsight, hindsight:paper]
+    policies: [hindsight, hindsight:paper, decentralized]
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, chain6, costly]}
     note: "not on longlink8: one episode's free bound took more than 6.7 CPU-minutes (not finished)"
 grid:
