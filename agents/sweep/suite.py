@@ -100,9 +100,8 @@ def combined_interval(d: np.ndarray) -> tuple[float, tuple[float, float] | None]
     return mean, (mean - half, mean + half)
 
 
-def _first_line(text: str | None, limit: int = 160) -> str:
-    line = (text or "unknown error").strip().splitlines()[0] if (text or "").strip() else "unknown error"
-    return line if len(line) <= limit else line[: limit - 1] + "…"
+def _first_line(text: str | None) -> str:
+    return text.strip().splitlines()[0] if (text or "").strip() else "unknown error"
 
 
 def _load_eval(out: Path, t: Trial) -> dict[str, Any] | None:
@@ -207,8 +206,9 @@ def _reference(sc: str, sweep: Sweep, results, docs) -> _Scenario:
     elif with_bound:
         r = results[with_bound[0].id]
         ref.bound_reason = f"trial {with_bound[0].id} {r['status']}: {_first_line(r.get('error'))}"
-    else:
-        ref.bound_reason = f"no trial evaluates {BOUND}"
+    else:  # the variant that has the bound is not run here, or none has it
+        has = [v for v, o in sweep.variants.items() if BOUND in (o.get("policies") or [])]
+        ref.bound_reason = _absent(sweep, has[0]) if has else f"no trial evaluates {BOUND}"
     return ref
 
 

@@ -3,9 +3,10 @@
 # episodes per scenario (paired). One sweep; the table is OUT/suite.md (policies x scenarios).
 #   python benchmarks/suite.py [--quick] [--workers 2]        (writes benchmarks/results/suite.md)
 #   coalenv sweep benchmarks/sweeps/suite.yml --workers 2 [--quick] [--resume]
-# Sized for <= 3 h on 2 cores with 2 Ray workers (about 2.4 h of trials by the single-run rates in
-# docs/choices.md, "The scenario suite"): the noisy and brake scenarios step the plant one 10 ms
-# step at a time (the closed-form period jump needs an undisturbed loop), 5 to 8 times slower.
+# Sized for <= 3 h on 2 cores with 2 Ray workers (an estimated 14,000 s of trials, about 2 h on two
+# free cores, from the single-run rates in docs/choices.md, "The scenario suite"): the noisy and
+# brake scenarios step the plant one 10 ms step at a time (the closed-form period jump needs an
+# undisturbed loop), 5 to 8 times slower.
 name: suite
 trial:
   timesteps: 60000         # env steps (decisions) of training per trial; mappo sets its own
@@ -31,13 +32,13 @@ variants:
     env_id: coalenv/PlatoonShielded-v0
     shield_budget: 0.0
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, longlink8, costly]}
-    note: "not on chain6: the shield evaluates r with the box worst case at N = 6, 9 env steps/s (3 h a trial)"
+    note: "not on chain6: the shield evaluates r with the box worst case at N = 6, 9 env steps/s (1.9 h a trial)"
   ppo-shield-0.1:
     algo: ppo
     env_id: coalenv/PlatoonShielded-v0
     shield_budget: 0.1
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, longlink8, costly]}
-    note: "not on chain6: the shield evaluates r with the box worst case at N = 6, 9 env steps/s (3 h a trial)"
+    note: "not on chain6: the shield evaluates r with the box worst case at N = 6, 9 env steps/s (1.9 h a trial)"
   # the reference policies: evaluated once per scenario (algo none: no training, no seed)
   reference: {algo: none, lmi_reference: true, policies: [lmi:ellipsoid, centralized, decentralized, random]}
   lmi-box:
@@ -49,12 +50,12 @@ variants:
     algo: none
     policies: [oracle, decentralized]
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, costly]}
-    note: "N = 4 only: the depth-1 oracle tries every topology each period, then follows the LMI switcher (minutes an episode at N = 6)"
+    note: "N = 4 only: the depth-1 oracle tries every topology each period, then follows the LMI switcher (one episode at N = 6 took over 3 min)"
   bounds:                  # the exact bounds: the cheapest schedule of each episode in hindsight
     algo: none
     policies: [hindsight, hindsight:paper, decentralized]
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, chain6, costly]}
-    note: "not on longlink8: one episode's free bound took more than 6.7 CPU-minutes (not finished)"
+    note: "not on longlink8: one episode's free bound had not finished after more than 6 CPU minutes"
 grid:
   scenario: [paper, noisy, brake, lossy, bursty, hetero, chain6, longlink8, costly]
   variant: [ppo, dqn, mappo, ppo-shield-0, ppo-shield-0.1, reference, lmi-box, oracle, bounds]
