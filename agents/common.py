@@ -13,7 +13,7 @@ import numpy as np
 
 from coalenv.config import PlatoonConfig, check_keys
 from coalenv.episode import EnvOptions, sample_initial_state
-from coalenv.errors import ConfigError, UnknownKeyError
+from coalenv.errors import ConfigError, ConfigTypeError, UnknownKeyError
 from coalenv.validate import mapping, read_mapping, shown, unknown_keys
 
 ALGOS = ("ppo", "a2c", "dqn")
@@ -140,11 +140,11 @@ class RunConfig:
         if self.platoon is None:
             object.__setattr__(self, "platoon", s.config)
         elif not isinstance(self.platoon, PlatoonConfig):
-            raise ConfigError(f"platoon: expected a PlatoonConfig but found {type(self.platoon).__name__}")
+            raise ConfigTypeError(f"platoon: expected a PlatoonConfig but found {type(self.platoon).__name__}")
         if self.env is None:
             object.__setattr__(self, "env", s.options)
         elif not isinstance(self.env, EnvOptions):
-            raise ConfigError(f"env: expected EnvOptions but found {type(self.env).__name__}")
+            raise ConfigTypeError(f"env: expected EnvOptions but found {type(self.env).__name__}")
         object.__setattr__(self, "shield_budget", check_budget(self.shield_budget))
         if self.shield_budget != 0.0 and self.env_id != SHIELDED_ID:
             raise ConfigError(

@@ -104,6 +104,35 @@ def test_built_in_policies_run_without_the_runs_shield():
     assert env.step(0)[4]["shielded"]
 
 
+def test_a_hindsight_schedule_is_replayed_in_the_env_and_a_bound_it_contradicts_is_refused(monkeypatch):
+    import dataclasses
+
+    import coalenv.bounds
+    from agents.evaluate import make_runner
+
+    run = RunConfig.from_mapping({"scenario": "noisy", "env": {"horizon_s": 5.0}})
+    (x0, xhat0), seed = heldout_initial_states(run, 1, 0)[0], 7
+    runner = make_runner("hindsight", run, 0)
+    ep = runner.episode(x0, xhat0, seed)
+    opts = {"initial_state": x0, "initial_estimate": xhat0}
+    # the env's own episode: the noise of reset(seed) and of its steps, the schedule as actions
+    env = run.make_env()
+    env.reset(seed=seed, options=opts)
+    charged = sum(env.step(int(a))[4]["cost_total"] for a in ep["topologies"])
+    assert ep["total"] == pytest.approx(charged, rel=1e-9) and ep["lower_bound"] <= ep["total"]
+    real = coalenv.bounds.hindsight_bound
+
+    def off_by_one_percent(*a, **k):
+        b = real(*a, **k)
+        return dataclasses.replace(b, cost=1.01 * b.cost)
+
+    monkeypatch.setattr(coalenv.bounds, "hindsight_bound", off_by_one_percent)
+    with pytest.raises(
+        ConfigError, match=r"^policies: hindsight: its schedule costs .* by the bound but .* in the env"
+    ):
+        runner.episode(x0, xhat0, seed)
+
+
 def test_bad_scenarios_are_errors_that_name_the_field(tmp_path, capsys):
     with pytest.raises(UnknownScenarioError, match=r"^scenario: unknown name 'hetro'; valid names are \['paper'"):
         RunConfig.from_mapping({"scenario": "hetro"})

@@ -10,7 +10,9 @@ cluster given by its address. The package holds one idea per module:
   the seeded random search (`sample_space`) and the trial ids;
 - `agents.sweep.trial`: one trial in a temporary folder, returned as an archive (`run_trial`);
 - `agents.sweep.engine`: the driver (`run_sweep`): Ray, the sweep folder, one retry, resume;
-- `agents.sweep.report`: the results table, the CSV files and the plots (`gather`).
+- `agents.sweep.report`: the results table, the CSV files and the plots (`gather`);
+- `agents.sweep.suite`: with named variants, the suite table: policies x scenarios against the
+  LMI switcher, paired over the episodes (`write_suite`).
 
 Every trial is validated before Ray starts (unknown keys, values out of range, unknown
 algorithms or envs). A trial's id is derived from its parameters, so `--resume` finds the
@@ -29,11 +31,13 @@ cluster needs no shared file system. ``OUT`` then holds::
     OUT/results.csv, results.md  one row per group of trials that differ only in the seed
     OUT/trials.csv               one row per trial
     OUT/plots/VAR.png            the metric against every swept variable
+    OUT/suite.md, .csv, .json    with variants: the suite table (policies x scenarios)
+    OUT/suite/SCENARIO.png       with variants: every policy against the LMI switcher, per scenario
 """
 
 from coalenv.errors import SweepError
 
-from . import engine, report, spec, trial
+from . import engine, report, spec, suite, trial
 from .engine import (
     CONNECT_TIMEOUT_S,
     MAX_ATTEMPTS,
@@ -47,16 +51,19 @@ from .report import TABLE_METRICS, best_row, gather, group_table, markdown_resul
 from .spec import (
     DISTRIBUTIONS,
     METRICS,
+    NO_TRAINING,
     SEARCH_TAG,
     SWEEP_VARS,
     Sweep,
     Trial,
+    apply_quick,
     build_trial,
     load_sweep,
     read_spec,
     sample_space,
     trial_id,
 )
+from .suite import combined_interval, suite_table, write_suite
 from .trial import THREAD_VARS, TrialFn, run_trial, train_and_evaluate, trial_commands
 
 __all__ = [
@@ -64,6 +71,7 @@ __all__ = [
     "DISTRIBUTIONS",
     "MAX_ATTEMPTS",
     "METRICS",
+    "NO_TRAINING",
     "SEARCH_TAG",
     "SWEEP_VARS",
     "TABLE_METRICS",
@@ -73,9 +81,11 @@ __all__ = [
     "SweepResult",
     "Trial",
     "TrialFn",
+    "apply_quick",
     "best_row",
     "build_trial",
     "check_address",
+    "combined_interval",
     "engine",
     "gather",
     "group_table",
@@ -90,8 +100,11 @@ __all__ = [
     "run_trial",
     "sample_space",
     "spec",
+    "suite",
+    "suite_table",
     "train_and_evaluate",
     "trial",
     "trial_commands",
     "trial_id",
+    "write_suite",
 ]
