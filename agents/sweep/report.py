@@ -1,5 +1,5 @@
 """What a sweep's results become: the group table (mean ± std across seeds), results.md, the
-CSV files and one plot per swept variable."""
+CSV files and one plot per swept variable; with variants, the suite table too (`agents.sweep.suite`)."""
 
 from __future__ import annotations
 
@@ -14,8 +14,12 @@ from coalenv.atomic import save_figure, write_csv, write_text
 from .spec import Sweep, Trial, format_value
 
 
-def _mean_std(xs: list[float]) -> tuple[float, float | None]:
-    a = np.asarray(xs, dtype=float)
+def _mean_std(xs: list[float | None]) -> tuple[float | None, float | None]:
+    """Mean and std (ddof 1) of the values that are there (a trial without the LMI switcher has
+    no ``vs_lmi``); None without any."""
+    a = np.asarray([x for x in xs if x is not None], dtype=float)
+    if a.size == 0:
+        return None, None
     return float(a.mean()), (float(a.std(ddof=1)) if a.size > 1 else None)
 
 
@@ -39,7 +43,7 @@ def group_table(sweep: Sweep, results: Mapping[str, dict[str, Any]]) -> list[dic
     rows = []
     for trials in groups.values():
         ok = [results[t.id] for t in trials if results[t.id]["status"] == "finished"]
-        row: dict[str, Any] = dict(zip(sweep.group_vars, (trials[0].params[v] for v in sweep.group_vars)))
+        row: dict[str, Any] = dict(zip(sweep.group_vars, (trials[0].params.get(v) for v in sweep.group_vars)))
         row["seeds"] = [t.seed for t in trials if results[t.id]["status"] == "finished"]
         row["trials"] = len(trials)
         row["failed"] = [t.id for t in trials if results[t.id]["status"] != "finished"]
@@ -48,7 +52,7 @@ def group_table(sweep: Sweep, results: Mapping[str, dict[str, Any]]) -> list[dic
                 row[m], row[m + "_std"] = _mean_std([r["metrics"][m] for r in ok])
             else:
                 row[m] = row[m + "_std"] = None
-        row["lmi_total"] = _mean_std([r["metrics"]["baselines"]["lmi"] for r in ok])[0] if ok else None
+        row["lmi_total"] = _mean_std([r["metrics"]["baselines"].get("lmi") for r in ok])[0] if ok else None
         row["train_s"] = _mean_std([sum(x.get("train_s", 0) for x in r["timings"]) for r in ok])[0] if ok else None
         rows.append(row)
     return rows
@@ -125,12 +129,16 @@ def gather(sweep: Sweep, results: Mapping[str, dict[str, Any]], out: Path) -> li
         r = results[t.id]
         m = r["metrics"] or {}
         per_trial.append(
-            [t.id, *(t.params[v] for v in sweep.swept), r["status"], r["attempts"], *(m.get(c) for c in cols)]
+            [t.id, *(t.params.get(v) for v in sweep.swept), r["status"], r["attempts"], *(m.get(c) for c in cols)]
             + [r["error"] or ""]
         )
     head = ["id", *sweep.swept, "status", "attempts", *cols, "error"]
     written.append(write_csv(out / "trials.csv", head, per_trial))
     written += plot_sweep(sweep, rows, out / "plots")
+    if sweep.variants:  # a study of variants: the suite table, policies x scenarios
+        from .suite import write_suite
+
+        written += write_suite(sweep, results, out)
     return written
 
 
