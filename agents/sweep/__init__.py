@@ -6,8 +6,12 @@ Stable-Baselines3 switcher (`coalenv train`) and scores it (`coalenv evaluate`) 
 initial conditions. Trials run as Ray tasks with one CPU each, on a local Ray instance or on a
 cluster given by its address. The package holds one idea per module:
 
-- `agents.sweep.spec`: the spec's validation and its expansion into `Trial` s (`load_sweep`),
-  the seeded random search (`sample_space`) and the trial ids;
+- `agents.sweep.keys`: the spec's vocabulary (its keys, the variables a grid may sweep) and the
+  small checks every part of it shares;
+- `agents.sweep.space`: what a spec crosses: the grid, the seeded random search
+  (`sample_space`), the named variants and the ``quick`` section;
+- `agents.sweep.spec`: the spec's validation and its expansion into `Trial` s (`load_sweep`)
+  and the trial ids;
 - `agents.sweep.trial`: one trial in a temporary folder, returned as an archive (`run_trial`);
 - `agents.sweep.engine`: the driver (`run_sweep`): Ray, the sweep folder, one retry, resume;
 - `agents.sweep.report`: the results table, the CSV files and the plots (`gather`);
