@@ -321,14 +321,14 @@ class PlatoonEnv(gym.Env):
             )
             if applied != mask:  # links were down: the requested ones are charged
                 charged, failed, mask = mask, mask & ~applied, applied
-        res = c.advance_one(mask, dist, charged=charged)
-        obs = self._finish_obs(res.outputs, res.rho, res.k)
-        self._done = res.diverged or res.truncated
-        self.topology_history.append(mask)
-        info = step_info(
-            self._labels, mask, res.rho, (res.J_x, res.J_e, res.comm, res.total), res.diverged, requested, cert, failed
+        _, _, _, jx, je, comm, total, diverged, truncated, rho, k, outputs, _, _, _ = c.advance_one(
+            mask, dist, charged=charged
         )
-        return obs, -res.total / self._reward_scale, res.diverged, res.truncated, info
+        obs = self._finish_obs(outputs, rho, k)
+        self._done = diverged or truncated
+        self.topology_history.append(mask)
+        info = step_info(self._labels, mask, rho, (jx, je, comm, total), diverged, requested, cert, failed)
+        return obs, -total / self._reward_scale, diverged, truncated, info
 
     def certificate_bounds(self) -> np.ndarray:
         """``r_Λ`` of every topology at the current decision (``inf`` for dropped ones)."""

@@ -158,6 +158,7 @@ class PlatoonParallelEnv(ParallelEnv):
         self._n_cars = self.config.n_cars
         # half of each own link's cost over a period, per topology and car
         self._link_half = 0.5 * cfg.link_cost * cfg.period_steps * self._own_link_count
+        self._link_half_rows = list(self._link_half)  # one row per topology: indexing a list is cheaper
         self._reward_scale = self.options.reward_scale
         self._rule = None
         self.np_random = np.random.default_rng()
@@ -365,29 +366,21 @@ class PlatoonParallelEnv(ParallelEnv):
                 self.np_random, self.config, self.options, c.k.item(0), mask, self._links, self._within
             )
         res = c.advance_one(mask, dist, car_costs=True, charged=None if charged == mask else charged)
-        obs = self._observations(res.outputs, res.rho, res.k)
+        _, _, _, jx, je, comm, total, diverged, truncated, rho, k, outputs, car, _, _ = res
+        obs = self._observations(outputs, rho, k)
         self.topology_history.append(mask)
         agents = self.agents
         # the divergence penalty is shared equally and charges no link cost
-        own = (res.car_costs if res.diverged else res.car_costs + self._link_half[charged]).tolist()
+        own = (car if diverged else car + self._link_half_rows[charged]).tolist()
         if self.reward_mode == "team":
-            rewards = dict.fromkeys(agents, -res.total / self._reward_scale)
+            rewards = dict.fromkeys(agents, -total / self._reward_scale)
         else:
             rewards = {a: -c / self._reward_scale for a, c in zip(agents, own)}
-        terms = dict.fromkeys(agents, res.diverged)
-        truncs = dict.fromkeys(agents, res.truncated)
-        shared = step_info(
-            self._labels,
-            mask,
-            res.rho,
-            (res.J_x, res.J_e, res.comm, res.total),
-            res.diverged,
-            requested,
-            cert,
-            charged & ~mask,
-        )
+        terms = dict.fromkeys(agents, diverged)
+        truncs = dict.fromkeys(agents, truncated)
+        shared = step_info(self._labels, mask, rho, (jx, je, comm, total), diverged, requested, cert, charged & ~mask)
         infos = self._infos(shared, own)
-        if res.diverged or res.truncated:
+        if diverged or truncated:
             self.agents = []
         return obs, rewards, terms, truncs, infos
 
