@@ -157,8 +157,8 @@ class PlatoonParallelEnv(ParallelEnv):
         self._info_certificate = self.options.info_certificate
         self._n_cars = self.config.n_cars
         # half of each own link's cost over a period, per topology and car
-        self._link_half = 0.5 * cfg.link_cost * cfg.period_steps * self._own_link_count
-        self._link_half_rows = list(self._link_half)  # one row per topology: indexing a list is cheaper
+        link_half = 0.5 * cfg.link_cost * cfg.period_steps * self._own_link_count
+        self._link_half_rows = list(link_half)  # one row per topology: indexing a list is cheaper
         self._reward_scale = self.options.reward_scale
         self._rule = None
         self.np_random = np.random.default_rng()
@@ -192,7 +192,6 @@ class PlatoonParallelEnv(ParallelEnv):
         lay = CarObservationLayout(n, self.max_degree)
         sl = lay.slices
         d = self.obs_size = lay.size
-        self._scalars = lay.scalars
         # the flat readout holds every car's observation in turn: each car's slice, and where its scalars go
         self._agent_slices = [(a, slice(i * d, (i + 1) * d)) for i, a in enumerate(self.possible_agents)]
         self._scalar_index = np.array([i * d + j for i in range(n) for j in range(lay.scalars.start, lay.scalars.stop)])
