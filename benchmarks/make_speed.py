@@ -52,9 +52,16 @@ def measure(tree: str, scenario: str) -> dict[str, float]:
     return {"wall": wall, "cpu": cpu}
 
 
+def bytecode_env() -> dict[str, str]:
+    """This process's environment with Python's bytecode cache on, as an installed package has it:
+    a shell that sets PYTHONDONTWRITEBYTECODE would otherwise make every fresh process compile the
+    modules that `gym.make` imports, and time the compiler."""
+    return {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def run_worker(tree: str, scenario: str) -> dict[str, float]:
     cmd = [sys.executable, __file__, "--worker", tree, "--scenarios", scenario]
-    res = subprocess.run(cmd, capture_output=True, text=True, cwd=tree, check=False)
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=tree, check=False, env=bytecode_env())
     if res.returncode != 0:
         raise SystemExit(f"worker on {tree} ({scenario}) failed:\n{res.stderr[-2000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
@@ -126,7 +133,8 @@ def main() -> None:
         f"Machine: {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}, "
         f"gymnasium {gym.__version__}, BLAS threads {os.environ.get('OPENBLAS_NUM_THREADS')}, "
         f"{time.strftime('%Y-%m-%d')}. Medians of {args.repeats} interleaved repeats, one fresh process per "
-        "tree, scenario and repeat, timing `gym.make` only (imports excluded); the ratio is the median of "
+        "tree, scenario and repeat, with the bytecode cache on (as an installed package has it; one untimed "
+        "process per tree first), timing `gym.make` only (imports excluded); the ratio is the median of "
         "the per-repeat ratios of the wall times"
         + (f"; the baseline trees are commits {', '.join(args.baseline)}" if args.baseline else "")
         + f". Load average (1 min) before / after: {load_before:.2f} / {load_after:.2f}.",

@@ -106,9 +106,12 @@ print(1e3 * dt)
 def fresh_process_ms(name: str, repeats: int, make: bool = False) -> float:
     """Median over ``repeats`` fresh processes of the first ``gain_table()`` call after ``import coalenv``,
     or with ``make`` of the first ``gym.make`` after it (which builds the env's model of the table)."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    # the bytecode cache on, as an installed package has it (a shell may set PYTHONDONTWRITEBYTECODE,
+    # and every fresh process would then time the compiler); one untimed process fills it
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPATH"] = str(ROOT)
     times = []
-    for _ in range(repeats):
+    for i in range(repeats + 1):
         out = subprocess.run(
             [sys.executable, "-c", FRESH.format(root=str(ROOT), name=name, make=make)],
             capture_output=True,
@@ -117,7 +120,8 @@ def fresh_process_ms(name: str, repeats: int, make: bool = False) -> float:
             env=env,
             cwd=ROOT,
         )
-        times.append(float(out.stdout.strip().splitlines()[-1]))
+        if i:
+            times.append(float(out.stdout.strip().splitlines()[-1]))
     return statistics.median(times)
 
 
@@ -215,7 +219,8 @@ def write(rows: list[dict], cmd: str, repeats: int) -> None:
         "`gain_table()` is `design_gains(scenario.config)`: it finds the shipped file by fingerprint, checks its "
         "checksum and re-targets it to the scenario's config. In-process: median of repeated calls in one "
         f"process; fresh process: median over {fresh_repeats(repeats)} fresh processes of the first call after "
-        "`import coalenv`; `gym.make`: median of `gym.make(scenario.gym_id)` (the env's construction, table load "
+        "`import coalenv`, with the bytecode cache on (as an installed package has it; one untimed process "
+        "first); `gym.make`: median of `gym.make(scenario.gym_id)` (the env's construction, table load "
         "included) once the process has built the env's model of the table (`coalenv.simulation.EnvModel`, "
         "cached per table); first `gym.make`: the first one in a fresh process (after a `gain_table()` call), "
         "which builds it, median of 3 processes. The last column is the target, on the table load. "
