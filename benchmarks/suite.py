@@ -9,9 +9,10 @@ benchmarks/sweeps/suite.yml --workers 2 [--quick]` runs): every scenario x every
 x 3 seeds, and the reference policies once per scenario, on the same held-out episodes. The
 sweep folder (default benchmarks/runs/NAME, not committed) gets the suite table (suite.md,
 suite.csv, suite.json, suite/SCENARIO.png: `agents.sweep.suite`); this script adds the command,
-the wall time and the machine at its head and copies it to benchmarks/results/suite.md
-(suite_quick.md with --quick). A sweep that was interrupted continues with --resume. Exit status
-1 when a trial failed (the table shows its cells as n/a with the error).
+the wall time and the machine at its head and copies the table to benchmarks/results/suite.md
+and the plots to benchmarks/results/suite/ (suite_quick.md and suite_quick/ with --quick). A
+sweep that was interrupted continues with --resume. Exit status 1 when a trial failed (the table
+shows its cells as n/a with the error).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from agents.sweep import load_sweep, run_sweep  # noqa: E402
 from agents.sweep.suite import write_suite  # noqa: E402
-from coalenv.atomic import write_text  # noqa: E402
+from coalenv.atomic import write_bytes, write_text  # noqa: E402
 
 SPEC = ROOT / "benchmarks" / "sweeps" / "suite.yml"
 
@@ -62,8 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     written = write_suite(sweep, res.results, out, header=header)
     text = (out / "suite.md").read_text()
-    write_text(results, text)
-    for p in [*written, results]:
+    published = [write_text(results, text)]
+    # the plots beside the table's copy: benchmarks/results/suite/SCENARIO.png
+    for png in sorted((out / "suite").glob("*.png")):
+        published.append(write_bytes(results.with_suffix("") / png.name, png.read_bytes()))
+    for p in [*written, *published]:
         print(f"wrote {p}")
     return 1 if res.failed else 0
 

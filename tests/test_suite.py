@@ -492,6 +492,11 @@ def test_the_tiny_suite_resumes_without_ray_and_is_not_overwritten(tiny_suite, t
     assert "`python benchmarks/suite.py --spec" in text and "10 trials, 0 run by this call" in text
     body = (out / "suite.md").read_text().split("\n", 2)[2]  # past the title
     assert text.endswith(body)
+    # the plots beside the copy, byte for byte
+    plots = sorted(p.name for p in (copy_ / "suite").glob("*.png"))
+    assert plots and sorted(p.name for p in (tmp_path / "results" / "suite").iterdir()) == plots
+    for name in plots:
+        assert (tmp_path / "results" / "suite" / name).read_bytes() == (copy_ / "suite" / name).read_bytes()
 
 
 def test_a_failed_reference_and_unpaired_episodes_are_shown_n_a(tiny_suite, tmp_path):
