@@ -187,13 +187,13 @@ def test_the_suite_spec_expands_every_trial_with_its_variant():
     s = sw.load_sweep(SUITE)
     raw = yaml.safe_load(SUITE.read_text())
     assert raw["grid"]["scenario"] == scenarios.names()
-    learners = ["ppo", "dqn", "mappo", "ppo-shield-0", "ppo-shield-0.1"]
+    learners = ["ppo", "dqn", "mappo", "ppo-shield-0", "ppo-shield-0.01"]
     small = [n for n in scenarios.names() if scenarios.get(n).config.n_cars == 4]
     by = {}
     for t in s.trials:
         by.setdefault((t.variant, t.scenario), []).append(t)
     # the shield's box at N = 6, the box and the bounds at N = 8, the oracle beyond N = 4: left out
-    absent = {("ppo-shield-0", "chain6"), ("ppo-shield-0.1", "chain6"), ("lmi-box", "longlink8")}
+    absent = {("ppo-shield-0", "chain6"), ("ppo-shield-0.01", "chain6"), ("lmi-box", "longlink8")}
     absent |= {("bounds", "longlink8")} | {("oracle", sc) for sc in scenarios.names() if sc not in small}
     assert set(by) == {(v, sc) for v in raw["grid"]["variant"] for sc in scenarios.names()} - absent
     assert len(s.trials) == (5 * 9 - 2) * 3 + 9 + (9 - 1) + len(small) + (9 - 1) == 161
@@ -209,7 +209,7 @@ def test_the_suite_spec_expands_every_trial_with_its_variant():
         assert RunConfig.from_mapping(t.run).platoon == scenarios.get(t.scenario).config
     ma = by[("mappo", "hetero")][0]
     assert (ma.algo, ma.env_id, ma.timesteps) == ("ppo", MULTI_AGENT_ID, 240000)
-    for v, budget in (("ppo-shield-0", 0.0), ("ppo-shield-0.1", 0.1)):
+    for v, budget in (("ppo-shield-0", 0.0), ("ppo-shield-0.01", 0.01)):
         t = by[(v, "lossy")][0]
         assert t.env_id == SHIELDED_ID and t.run["shield_budget"] == budget and t.run["env"]["link_loss"] == 0.2
     assert by[("dqn", "paper")][0].algo == "dqn" and by[("ppo", "paper")][0].timesteps == 60000
@@ -374,7 +374,7 @@ def tiny_suite_spec() -> dict:
         hyperparams={"ppo": {"n_steps": 64, "batch_size": 64, "n_epochs": 1}},
         env={"horizon_s": 5.0},
     )
-    keep = ("ppo", "ppo-shield-0.1", "reference", "lmi-box", "bounds")
+    keep = ("ppo", "ppo-shield-0.01", "reference", "lmi-box", "bounds")
     spec["variants"] = {k: spec["variants"][k] for k in keep}
     spec["grid"] = {"scenario": ["paper", "costly"], "variant": list(keep), "seed": [0]}
     return spec
@@ -420,7 +420,7 @@ def test_the_tiny_suite_table_is_what_evaluate_says(tiny_suite, tmp_path):
         assert (out / p).stat().st_size > 0, p
     table = read_suite_csv(out / "suite.csv")
     rows = list(dict.fromkeys(k[0] for k in table))
-    assert rows == ["ppo", "ppo-shield-0.1", "lmi", "lmi:ellipsoid", "centralized", "decentralized", "random"] + [
+    assert rows == ["ppo", "ppo-shield-0.01", "lmi", "lmi:ellipsoid", "centralized", "decentralized", "random"] + [
         "lmi:box",
         "hindsight",
         "hindsight:paper",
@@ -508,7 +508,7 @@ def test_a_failed_reference_and_unpaired_episodes_are_shown_n_a(tiny_suite, tmp_
     error = "ConfigError: policies: hindsight: the bound does not describe this env's episodes"
     results[bounds].update(status="failed", metrics=None, error=error)
     # a learner trial whose witness of the pairing ran on other episodes, and one without a witness
-    shielded = trial_of(res, "ppo-shield-0.1", "paper")
+    shielded = trial_of(res, "ppo-shield-0.01", "paper")
     p = copy_ / "trials" / shielded / "evaluate" / "eval.json"
     doc = json.loads(p.read_text())
     doc["policies"]["decentralized"]["per_episode"][0]["total"] += 1.0
@@ -525,11 +525,11 @@ def test_a_failed_reference_and_unpaired_episodes_are_shown_n_a(tiny_suite, tmp_
         assert r["vs_lmi_pct"] == "" and r["remark"] == f"failed: {error}"
         assert table[(name, "paper")]["vs_lmi_pct"] != ""
     assert (
-        table[("ppo-shield-0.1", "costly")]["vs_lmi_pct"] != ""
-        and table[("ppo-shield-0.1", "costly")]["regret_pct"] == ""
+        table[("ppo-shield-0.01", "costly")]["vs_lmi_pct"] != ""
+        and table[("ppo-shield-0.01", "costly")]["regret_pct"] == ""
     )
-    assert table[("ppo-shield-0.1", "paper")]["vs_lmi_pct"] == ""
-    assert table[("ppo-shield-0.1", "paper")]["remark"] == (
+    assert table[("ppo-shield-0.01", "paper")]["vs_lmi_pct"] == ""
+    assert table[("ppo-shield-0.01", "paper")]["remark"] == (
         "seed 0: not paired: decentralized costs otherwise per episode than in the reference trial"
     )
     assert table[("ppo", "costly")]["vs_lmi_pct"] == "" and "no policy in common" in table[("ppo", "costly")]["remark"]
@@ -541,7 +541,7 @@ def test_a_failed_reference_and_unpaired_episodes_are_shown_n_a(tiny_suite, tmp_
     assert (
         "| **ppo** | +" in md
         and "| n/a (not paired, R2) |" in md
-        and "| **ppo-shield-0.1** | n/a (not paired, R3) |" in md
+        and "| **ppo-shield-0.01** | n/a (not paired, R3) |" in md
     )
     assert "- **R2** (ppo on costly): seed 0: no policy in common with the scenario's reference trial" in md
     assert "| `hindsight` | -" in md and " | n/a (failed, R4) |" in md

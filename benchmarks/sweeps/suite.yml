@@ -33,10 +33,10 @@ variants:
     shield_budget: 0.0
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, longlink8, costly]}
     note: "not on chain6: the shield evaluates r with the box worst case at N = 6, 9 env steps/s (1.9 h a trial)"
-  ppo-shield-0.1:
+  ppo-shield-0.01:
     algo: ppo
     env_id: coalenv/PlatoonShielded-v0
-    shield_budget: 0.1
+    shield_budget: 0.01       # the best budget of benchmarks/price_of_certification.py (B = 0.01: -5.02 % on every seed)
     only: {scenario: [paper, noisy, brake, lossy, bursty, hetero, longlink8, costly]}
     note: "not on chain6: the shield evaluates r with the box worst case at N = 6, 9 env steps/s (1.9 h a trial)"
   # the reference policies: evaluated once per scenario (algo none: no training, no seed)
@@ -58,7 +58,7 @@ variants:
     note: "not on longlink8: one episode's free bound had not finished after more than 6 CPU minutes"
 grid:
   scenario: [paper, noisy, brake, lossy, bursty, hetero, chain6, longlink8, costly]
-  variant: [ppo, dqn, mappo, ppo-shield-0, ppo-shield-0.1, reference, lmi-box, oracle, bounds]
+  variant: [ppo, dqn, mappo, ppo-shield-0, ppo-shield-0.01, reference, lmi-box, oracle, bounds]
   seed: [0, 1, 2]
 # coalenv sweep benchmarks/sweeps/suite.yml --quick: the same study, small (one seed, short
 # training, 10 episodes per scenario); the `quick` section is merged over the spec
