@@ -182,7 +182,8 @@ class PlatoonCore:
         out_w = 0 if readout is None else self.readout.shape[2]
         self._out_w = out_w
 
-        self._fused, self._fused_batch = kernels.period_matrices(m, self._readout_z)
+        self._fused = kernels.period_matrices(m, self._readout_z)
+        self._fused_batch: np.ndarray | None = None  # the many-row layout, built when first needed
         # scalar copies for `advance_one`
         self._bound2 = self.diverge_bound**2
         self._comm = m.link_cost_period.tolist()
@@ -350,6 +351,8 @@ class PlatoonCore:
         rho0 = self.rho if every else self.rho[idx]
         if disturbance is None and steps == T and self._closed_form_ok and not record:
             z0 = self._z if every else self._z[idx]
+            if self._fused_batch is None:
+                self._fused_batch = kernels.batch_matrices(self._fused, self.n_xi)
             xi, jx, je, norm2, outputs = kernels.closed_form_period(z0, order, spans, self._fused_batch, self._out_w)
             if car_costs:
                 xi0 = z0[:, : self.n_xi]

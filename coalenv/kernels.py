@@ -46,12 +46,12 @@ def affine_readout_map(readout, bias, n_topologies: int, n: int):
     return readout, bias, np.ascontiguousarray(np.concatenate([readout, bias[:, None, :]], axis=1))
 
 
-def period_matrices(model, readout_z: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """The fused per-topology matrices of a full undisturbed period, as maps of ``z0 = [ξ0; 1]``.
+def period_matrices(model, readout_z: np.ndarray | None) -> np.ndarray:
+    """The fused per-topology matrices of a full undisturbed period of one row, as maps of ``z0 = [ξ0; 1]``.
 
-    - one row (``z0 @ one[mask]``): ``[G_x ξ0; 0 | G_e ξ0; 0 | ΦᵀΦ ξ0; 0 | z_T | readout(z_T)]``,
-      so that ``J_x``, ``J_e`` and ``‖ξ_T‖²`` are one dot of the first blocks with ``z0``;
-    - many rows (``z0 @ batch[mask]``): ``[ξ_T | G_x ξ0 | G_e ξ0 | readout(z_T)]``.
+    ``z0 @ one[mask]`` is ``[G_x ξ0; 0 | G_e ξ0; 0 | ΦᵀΦ ξ0; 0 | z_T | readout(z_T)]``, so that
+    ``J_x``, ``J_e`` and ``‖ξ_T‖²`` are one dot of the first blocks with ``z0``. `batch_matrices`
+    rearranges them for many rows.
 
     ``model`` is the table's `coalenv.simulation.EnvModel`; ``readout_z`` is `affine_readout_map`'s map.
     """
@@ -60,17 +60,23 @@ def period_matrices(model, readout_z: np.ndarray | None) -> tuple[np.ndarray, np
     w = n + 1
     e = 0 if readout_z is None else readout_z.shape[2]
     one = np.zeros((M, w, 4 * w + e))  # every block written in place, the rest left zero
-    batch = np.zeros((M, w, 3 * n + e))
-    one[:, :n, :n] = batch[:, :n, n : 2 * n] = m.gram[:, 0]
-    one[:, :n, w : w + n] = batch[:, :n, 2 * n : 3 * n] = m.gram[:, 1]
+    one[:, :n, :n] = m.gram[:, 0]
+    one[:, :n, w : w + n] = m.gram[:, 1]
     np.einsum("mij,mkj->mik", m.phi_t, m.phi_t, out=one[:, :n, 2 * w : 2 * w + n])  # ΦᵀΦ
     phi_z = one[:, :, 3 * w : 4 * w]  # the period as a map of z: z_T = z0 @ phi_z, the constant kept
-    phi_z[:, :n, :n] = batch[:, :n, :n] = m.phi_t
+    phi_z[:, :n, :n] = m.phi_t
     phi_z[:, n, n] = 1.0
     if readout_z is not None:
         np.matmul(phi_z, readout_z, out=one[:, :, 4 * w :])
-        batch[:, :, 3 * n :] = one[:, :, 4 * w :]
-    return one, batch
+    return one
+
+
+def batch_matrices(one: np.ndarray, n: int) -> np.ndarray:
+    """`period_matrices`'s blocks for many rows (``z0 @ batch[mask]``): ``[ξ_T | G_x ξ0 | G_e ξ0 |
+    readout(z_T)]``, the same numbers rearranged (the constant row of each block carries over)."""
+    w = n + 1
+    blocks = [one[:, :, 3 * w : 3 * w + n], one[:, :, :n], one[:, :, w : w + n], one[:, :, 4 * w :]]
+    return np.ascontiguousarray(np.concatenate(blocks, axis=2))
 
 
 def car_cost_matrices(one: np.ndarray, gram_car: np.ndarray) -> np.ndarray:
@@ -259,6 +265,7 @@ __all__ = [
     "check_disturbance",
     "closed_form_period",
     "initial_rows",
+    "batch_matrices",
     "period_matrices",
     "plant_steps",
     "rho_steps",

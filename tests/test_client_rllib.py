@@ -1,4 +1,5 @@
-"""RLlib as a client of the PettingZoo env: one PPO iteration, one policy shared by all cars.
+"""RLlib as a client of the PettingZoo env: one PPO iteration, one policy shared by all cars, on
+every named scenario.
 
 Runs where ``ray[rllib]`` is installed (``.ci/rllib`` builds such a virtual env, with the
 gymnasium that RLlib pins); skipped elsewhere.
@@ -16,25 +17,31 @@ from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv  # noqa:
 from ray.tune.registry import register_env  # noqa: E402
 
 import coalenv  # noqa: E402
+from coalenv import scenarios  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def ray_session():
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RAY_USAGE_STATS_ENABLED", "0")  # no network here
-        ray.init(num_cpus=1, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False)
+        # address="local": a Ray instance of its own, even where another one runs (a sweep, say)
+        ray.init(address="local", num_cpus=1, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False)
         try:
             yield
         finally:
             ray.shutdown()
 
 
-def test_ppo_one_iteration_with_a_shared_policy(ray_session):
+@pytest.mark.parametrize("scenario", scenarios.names())
+def test_ppo_one_iteration_with_a_shared_policy(ray_session, scenario):
     torch = pytest.importorskip("torch")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        register_env("coalenv_ma", lambda cfg: ParallelPettingZooEnv(coalenv.parallel_env(**cfg)))
+        if scenario == "paper":  # the plain env, as the PettingZoo docs make it
+            register_env("coalenv_ma", lambda cfg: ParallelPettingZooEnv(coalenv.parallel_env(**cfg)))
+        else:  # a named scenario: its links, vehicles, disturbances and size
+            register_env("coalenv_ma", lambda cfg: ParallelPettingZooEnv(scenarios.make_parallel(scenario, **cfg)))
         config = (
             PPOConfig()
             .environment("coalenv_ma", env_config={"horizon_s": 5.0})
