@@ -129,10 +129,10 @@ class PlatoonParallelEnv(ParallelEnv):
         self._own_links = self.own_links
         self.max_degree = max([1] + [len(v) for v in self._own_links])
         # which (car, slot) requests each link: link k = {a, b}
-        self._slots = []
-        for k, (a, b) in enumerate(cfg.links):
-            self._slots.append(((a - 1, self._own_links[a - 1].index(k)), (b - 1, self._own_links[b - 1].index(k))))
-        self._slot_list = [(1 << k, sa, sb) for k, (sa, sb) in enumerate(self._slots)]
+        self._slot_list = [
+            (1 << k, (a - 1, self._own_links[a - 1].index(k)), (b - 1, self._own_links[b - 1].index(k)))
+            for k, (a, b) in enumerate(cfg.links)
+        ]
         d = self.max_degree
         self._request_codes = {
             bits: sum(b << s for s, b in enumerate(bits)) for bits in itertools.product((0, 1), repeat=d)
@@ -143,10 +143,9 @@ class PlatoonParallelEnv(ParallelEnv):
         if d * n <= 12:
             self._mask_of_codes = [self._mask_of_requests(key) for key in range(1 << (d * n))]
         self.model = g.model
-        self._build_observation_maps()
-        const = self._const.reshape(self.n_topologies, -1)
-        self.core = make_core(self.gain_table, self.options, 1, readout=self._maps, readout_bias=const)
-        self._own_link_count = np.array(
+        maps, const = self._build_observation_maps()
+        self.core = make_core(self.gain_table, self.options, 1, readout=maps, readout_bias=const)
+        own_link_count = np.array(
             [[sum(mask >> k & 1 for k in own) for own in self._own_links] for mask in range(self.n_topologies)],
             dtype=float,
         )
@@ -157,7 +156,7 @@ class PlatoonParallelEnv(ParallelEnv):
         self._info_certificate = self.options.info_certificate
         self._n_cars = self.config.n_cars
         # half of each own link's cost over a period, per topology and car
-        link_half = 0.5 * cfg.link_cost * cfg.period_steps * self._own_link_count
+        link_half = 0.5 * cfg.link_cost * cfg.period_steps * own_link_count
         self._link_half_rows = list(link_half)  # one row per topology: indexing a list is cheaper
         self._reward_scale = self.options.reward_scale
         self._rule = None
@@ -184,8 +183,9 @@ class PlatoonParallelEnv(ParallelEnv):
             raise UnknownNameError(f"agent: expected one of {self.possible_agents} but found {agent!r}")
         return agent
 
-    def _build_observation_maps(self) -> None:
-        """Per topology, the linear map ξ -> every car's observation (N, d), plus constants."""
+    def _build_observation_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per topology, the linear map ξ -> every car's observation, flat ``(2^L, 7N, N d)``, and its
+        constant part ``(2^L, N d)``; sets the observation layout's slices and bounds."""
         cfg = self.config
         n, nx, nu = cfg.n_cars, cfg.n_x, cfg.n_u
         nxi = 2 * nx + nu
@@ -219,8 +219,6 @@ class PlatoonParallelEnv(ParallelEnv):
                 const[mask, i, sl["id"].start + i] = 1.0
                 for slot, k in enumerate(self._own_links[i]):
                     const[mask, i, sl["links"].start + slot] = float(mask >> k & 1)
-        self._maps = maps
-        self._const = const
         b = self.options.diverge_bound
         low = np.zeros(d)
         high = np.ones(d)
@@ -234,6 +232,7 @@ class PlatoonParallelEnv(ParallelEnv):
             low[sl[name]], high[sl[name]] = box.low[g_sl[name]][0], box.high[g_sl[name]][0]
         high[sl["time"]] = box.high[g_sl["time"]][0]
         self._obs_low, self._obs_high = low, high
+        return maps, const.reshape(m_all, n * d)
 
     # ------------------------------------------------------------- helpers
     def _observations(self, linear: np.ndarray, rho: float, k: int) -> dict[str, np.ndarray]:
@@ -271,7 +270,7 @@ class PlatoonParallelEnv(ParallelEnv):
                 key |= code << shift
         except TypeError:  # a nested row: not hashable
             return self._topology_of_rows(rows)
-        return self._mask_of_codes[key] if self._mask_of_codes is not None else self._mask_of_requests(key)
+        return self._mask_of_key(key)
 
     def _topology_of_rows(self, rows: list[Any]) -> int:
         """`topology_of` for rows not given as 0/1 sequences of the right length: each is checked
@@ -284,6 +283,10 @@ class PlatoonParallelEnv(ParallelEnv):
         key = 0
         for shift, row in zip(self._code_shifts, rows):
             key |= self._request_codes[tuple(np.asarray(row).astype(int).tolist())] << shift
+        return self._mask_of_key(key)
+
+    def _mask_of_key(self, key: int) -> int:
+        """The link bitmask of the packed request codes ``key``: from the table when there is one."""
         return self._mask_of_codes[key] if self._mask_of_codes is not None else self._mask_of_requests(key)
 
     def _mask_of_requests(self, key: int) -> int:
