@@ -93,9 +93,10 @@ def scenario_platoon_fields(name: str) -> dict[str, Any]:
     cfg = scenarios.get(name).config
     base = PlatoonConfig(n_cars=cfg.n_cars)
     out = {"n_cars": cfg.n_cars} if cfg.n_cars != PlatoonConfig().n_cars else {}
+    values = cfg.to_dict()
     for f in dataclasses.fields(PlatoonConfig):
         if getattr(cfg, f.name) != getattr(base, f.name):
-            out[f.name] = cfg.to_dict()[f.name]
+            out[f.name] = values[f.name]
     return out
 
 

@@ -147,8 +147,8 @@ class HindsightRunner:
         space = env.action_space
         env.reset(seed=seed, options=opts)
         total = 0.0
+        discrete = isinstance(space, gym.spaces.Discrete)
         for top in schedule:
-            discrete = isinstance(space, gym.spaces.Discrete)
             action = int(top) if discrete else np.array([(int(top) >> i) & 1 for i in range(space.n)])
             _, _, te, tr, info = env.step(action)
             total += info["cost_total"]
@@ -254,8 +254,9 @@ def load_model_runner(path: Path, run: RunConfig) -> PolicyRunner:
         import warnings
 
         warnings.warn(f"{label}: evaluated on another platoon or env options than it was trained on", stacklevel=2)
-    if RunConfig(env_id, run.platoon, run.env, scenario=run.scenario).multi_agent:
-        env = RunConfig(env_id, run.platoon, run.env, scenario=run.scenario).make_parallel_env()
+    own = RunConfig(env_id, run.platoon, run.env, scenario=run.scenario)
+    if own.multi_agent:
+        env = own.make_parallel_env()
         check_spaces(model, _AgentSpaces(env), str(model_path), hint)
         return PolicyRunner(label, model, env, multi_agent=True)
     shielded = env_id == SHIELDED_ID

@@ -20,10 +20,10 @@ shielded PPO reach >= 3 % below the LMI switcher.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import platform
-import re
 import shutil
 import statistics
 import sys
@@ -88,17 +88,13 @@ def main() -> None:
     train_s = time.perf_counter() - t_train
     if args.train_only:
         return
-    # each run's own training time, as `agents.train` recorded it ("... in 60.1 s ...")
-    run_s = [
-        float(re.search(r" in ([0-9.]+) s", (p / "train_time.txt").read_text()).group(1))
-        for b in budgets
-        for p in trained[b]
-    ]
+    # each run's own training time, as `agents.train` recorded it
+    run_s = [json.loads((p / "train.json").read_text())["train_s"] for b in budgets for p in trained[b]]
     if args.skip_train and run_s:
         trained_how = (
             f"the {len(run_s)} PPO runs were trained before this command (`--train-only`, two processes in "
             f"parallel), {statistics.median(run_s):.0f} s median and {sum(run_s):.0f} s in all by their "
-            "`train_time.txt`, on a machine other jobs shared"
+            "`train.json`, on a machine other jobs shared"
         )
     else:
         trained_how = f"training took {train_s:.0f} s"

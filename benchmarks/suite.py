@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from agents.sweep import load_sweep, run_sweep  # noqa: E402
-from agents.sweep.suite import write_suite  # noqa: E402
+from agents.sweep.suite import markdown_suite, suite_table  # noqa: E402
 from coalenv.atomic import write_bytes, write_text  # noqa: E402
 
 SPEC = ROOT / "benchmarks" / "sweeps" / "suite.yml"
@@ -61,13 +61,13 @@ def main(argv: list[str] | None = None) -> int:
         + f"; {platform.platform()}, {os.cpu_count()} CPUs, load average {load:.2f} at the start "
         f"({time.strftime('%Y-%m-%d')}). Sweep folder: `{_shown(out)}`."
     )
-    written = write_suite(sweep, res.results, out, header=header)
-    text = (out / "suite.md").read_text()
-    published = [write_text(results, text)]
+    # the sweep wrote the suite's table, csv, json and plots; the table again, with this call at its head
+    text = markdown_suite(suite_table(sweep, res.results, out), header)
+    published = [write_text(out / "suite.md", text), write_text(results, text)]
     # the plots beside the table's copy: benchmarks/results/suite/SCENARIO.png
     for png in sorted((out / "suite").glob("*.png")):
         published.append(write_bytes(results.with_suffix("") / png.name, png.read_bytes()))
-    for p in [*written, *published]:
+    for p in published:
         print(f"wrote {p}")
     return 1 if res.failed else 0
 
