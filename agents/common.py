@@ -36,11 +36,15 @@ HELDOUT_TAG = 0x7E57_5E7
 VALIDATION_EPISODES = 20
 
 
+def _near_hint(name: Any, valid: list[str]) -> str:
+    """``"; did you mean 'X'?"`` for the valid name nearest to ``name``, or ``""``."""
+    near = difflib.get_close_matches(name, valid, n=1, cutoff=0.4) if isinstance(name, str) else []
+    return f"; did you mean {near[0]!r}?" if near else ""
+
+
 def unknown_name_error(kind: str, name: Any, valid: Iterable[str]) -> ConfigError:
     valid = list(valid)
-    near = difflib.get_close_matches(name, valid, n=1, cutoff=0.4) if isinstance(name, str) else []
-    hint = f"; did you mean {near[0]!r}?" if near else ""
-    return ConfigError(f"unknown {kind} {shown(name)}: valid names are {valid}{hint}")
+    return ConfigError(f"unknown {kind} {shown(name)}: valid names are {valid}{_near_hint(name, valid)}")
 
 
 def check_name(kind: str, name: Any, valid: Iterable[str]) -> str:
@@ -72,12 +76,9 @@ def check_env_id(env_id: Any) -> str:
     ids = scenario_env_ids()
     if isinstance(env_id, str) and (env_id in ENV_IDS or env_id in ids):
         return env_id
-    every = [*ENV_IDS, *ids]
-    near = difflib.get_close_matches(env_id, every, n=1, cutoff=0.4) if isinstance(env_id, str) else []
-    hint = f"; did you mean {near[0]!r}?" if near else ""
     raise ConfigError(
         f"unknown env {shown(env_id)}: valid names are {list(ENV_IDS)} or a scenario's id "
-        f"(coalenv/Platoon-<Tag>-v0, coalenv/PlatoonMA-<Tag>-v1){hint}"
+        f"(coalenv/Platoon-<Tag>-v0, coalenv/PlatoonMA-<Tag>-v1){_near_hint(env_id, [*ENV_IDS, *ids])}"
     )
 
 

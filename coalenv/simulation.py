@@ -18,7 +18,7 @@ from .closedloop import PeriodStack, closed_loops, cost_weights
 from .config import PlatoonConfig
 from .gains import GainTable
 from .model import continuous_matrices
-from .topology import coalitions, n_links_on, n_topologies
+from .topology import coalitions, n_links_on, n_topologies, owners
 
 
 def leader_input_column(config: PlatoonConfig) -> np.ndarray:
@@ -78,7 +78,7 @@ class EnvModel:
         nx, ny, n = cfg.n_x, cfg.n_y, cfg.n_cars
         wx, we = cost_weights(cfg)
         T = cfg.period_steps
-        owner = np.concatenate([np.repeat(np.arange(n), 3), np.arange(n), np.repeat(np.arange(n), 3)])
+        owner = owners(cfg)["xi"]  # the car of each entry of ξ = [x; u; e]
         w_all = wx + we
         # every certified topology at once: the loop runs over the period's plant steps
         mk, a = closed_loops(table)

@@ -33,7 +33,7 @@ from coalenv.config import PlatoonConfig
 from coalenv.errors import ConfigError
 from coalenv.validate import plain
 
-from ..common import ALGOS, MULTI_AGENT_ID, RunConfig, check_env_id, split_env_id
+from ..common import ALGOS, DEFAULT_SCENARIO, MULTI_AGENT_ID, RunConfig, check_env_id, split_env_id
 from ..hyperparameters import MAX_ENVS, check_hyperparams
 from .keys import (  # noqa: F401  (the spec's vocabulary is part of this module's interface)
     DEFAULT_TRIAL,
@@ -124,7 +124,7 @@ class Trial:
             d.pop("variant")
         if d["lmi_reference"]:
             d.pop("lmi_reference")
-        if d["run"].get("scenario") == "paper":
+        if d["run"].get("scenario") == DEFAULT_SCENARIO:
             d["run"] = {k: v for k, v in d["run"].items() if k != "scenario"}
         return d
 
