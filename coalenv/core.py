@@ -174,6 +174,7 @@ class PlatoonCore:
         # the rows' [ξ; 1]: the constant carries the readout's bias through the products
         self._z = np.zeros((K, n + 1))
         self._z[:, n] = 1.0
+        self._z_rows = list(self._z)  # one view per row: `advance_one` reads and writes a row in place
         self.xi = self._z[:, :n]
         self.rho = np.zeros(K)
         self.k = np.zeros(K, dtype=np.int64)
@@ -228,17 +229,17 @@ class PlatoonCore:
             xh = np.asarray(xhat0, dtype=float)
             if x.shape != (nx,) or xh.shape != (nx,):
                 raise ConfigError(f"x0, xhat0: expected finite values of shape ({nx},) but found {x.shape}, {xh.shape}")
-            sx = x.dot(x)
-            if not sx + xh.dot(xh) < math.inf and not (np.isfinite(x).all() and np.isfinite(xh).all()):
-                raise ConfigError(f"x0, xhat0: expected finite values of shape ({nx},) but found {x.shape}, {xh.shape}")
             e = xh - x
-            norm2 = sx + e.dot(e)
+            norm2 = x.dot(x) + e.dot(e)
+            # a NaN or inf makes norm2 so (finite values may overflow it: only the bound refuses them)
+            if not norm2 < math.inf and not (np.isfinite(x).all() and np.isfinite(xh).all()):
+                raise ConfigError(f"x0, xhat0: expected finite values of shape ({nx},) but found {x.shape}, {xh.shape}")
             if not norm2 <= self._bound2:
                 raise ConfigError(
                     f"reset: the initial ‖[x; u; e]‖ = {math.sqrt(norm2):.4g} exceeds "
                     f"diverge_bound = {self.diverge_bound:g}"
                 )
-            z = self._z[rows]
+            z = self._z_rows[rows]
             z[:nx] = x
             z[nx : nx + nu] = 0.0
             z[nx + nu : -1] = e
@@ -410,7 +411,7 @@ class PlatoonCore:
         """
         fused = None if disturbance is not None else (self._one_car() if car_costs else self._one).get(mask)
         if fused is not None:
-            z0 = self._z[row]
+            z0 = self._z_rows[row]
             y = z0.dot(fused)  # the method: less dispatch than `@` for one vector
             w = self.n_xi + 1
             q = self._q_car if car_costs else 3
@@ -421,7 +422,7 @@ class PlatoonCore:
             if norm2 <= self._bound2 and total < math.inf:  # not diverged: nothing to settle
                 k = self.k.item(row) + self.period_steps
                 rho = self._rho_a[mask] * self.rho.item(row) + self._rho_b[mask]
-                self._z[row] = y[q * w : (q + 1) * w]
+                z0[:] = y[q * w : (q + 1) * w]
                 self.rho[row] = rho
                 self.k[row] = k
                 self.topology[row] = mask

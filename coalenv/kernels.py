@@ -178,9 +178,10 @@ def closed_form_period(z0: np.ndarray, order: np.ndarray | None, spans: Spans, f
     if out_w:
         outputs = np.empty((r, out_w))
         outputs[order] = y[:, 3 * n :]
-    q = np.empty((3, r))
-    q[:, order] = (jx, je, norm2)
-    return xi, q[0], q[1], q[2], outputs
+    # the three per-row numbers back in the rows' order: gathers by the inverse permutation
+    inv = np.empty(r, dtype=np.int64)
+    inv[order] = np.arange(r)
+    return xi, jx[inv], je[inv], norm2[inv], outputs
 
 
 def check_disturbance(dist, r: int, steps: int, n_x: int, n_y: int) -> None:

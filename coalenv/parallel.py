@@ -42,6 +42,7 @@ REWARDS = ("team", "local")
 
 #: Action row types that take `PlatoonParallelEnv.topology_of`'s lookup (what the clients pass).
 _ROWS = (list, tuple)
+_BITS = frozenset((0, 1))
 
 
 class PlatoonParallelEnv(ParallelEnv):
@@ -128,23 +129,20 @@ class PlatoonParallelEnv(ParallelEnv):
         """Every car's links (indices into ``config.links``), in the order of its action entries."""
         self._own_links = self.own_links
         self.max_degree = max([1] + [len(v) for v in self._own_links])
-        # which (car, slot) requests each link: link k = {a, b}
-        self._slot_list = [
-            (1 << k, (a - 1, self._own_links[a - 1].index(k)), (b - 1, self._own_links[b - 1].index(k)))
+        d = self.max_degree
+        # the cars' requests in turn, d entries each: the two entries that ask for link k = {a, b}
+        self._link_requests = [
+            (1 << k, d * (a - 1) + self._own_links[a - 1].index(k), d * (b - 1) + self._own_links[b - 1].index(k))
             for k, (a, b) in enumerate(cfg.links)
         ]
-        d = self.max_degree
-        self._request_codes = {
-            bits: sum(b << s for s, b in enumerate(bits)) for bits in itertools.product((0, 1), repeat=d)
-        }
-        self._code_shifts = [d * i for i in range(n)]
-        # all the cars' requests at once, when the table stays small (4096 entries)
-        self._mask_of_codes = None
+        # every request at once -> link bitmask, when the table stays small (4096 entries)
+        self._mask_of_bits = None
         if d * n <= 12:
-            self._mask_of_codes = [self._mask_of_requests(key) for key in range(1 << (d * n))]
+            self._mask_of_bits = {bits: self._mask_of_requests(bits) for bits in itertools.product((0, 1), repeat=d * n)}
         self.model = g.model
-        maps, const = self._build_observation_maps()
-        self.core = make_core(self.gain_table, self.options, 1, readout=maps, readout_bias=const)
+        readout, bias, self._obs_index = self._build_observation_index()
+        self._obs_index = list(self._obs_index)  # one row per topology: indexing a list is cheaper
+        self.core = make_core(self.gain_table, self.options, 1, readout=readout, readout_bias=bias)
         own_link_count = np.array(
             [[sum(mask >> k & 1 for k in own) for own in self._own_links] for mask in range(self.n_topologies)],
             dtype=float,
@@ -183,42 +181,49 @@ class PlatoonParallelEnv(ParallelEnv):
             raise UnknownNameError(f"agent: expected one of {self.possible_agents} but found {agent!r}")
         return agent
 
-    def _build_observation_maps(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per topology, the linear map ξ -> every car's observation, flat ``(2^L, 7N, N d)``, and its
-        constant part ``(2^L, N d)``; sets the observation layout's slices and bounds."""
+    def _build_observation_index(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every car's observation as a gather from one short vector ``g``.
+
+        ``g = [x̂ (× 1/4), u (× 1/8), ρ, log ρ, time, 0, 1]`` is the core's readout of the
+        next state (a linear map of ξ and a constant; the three scalars are filled in
+        per step). Returns the readout ``(7N, G)``, its constant ``(G,)`` and, per
+        topology, the positions in ``g`` of every car's observation, ``(2^L, N, d)``; sets the observation layout's size and bounds.
+        """
         cfg = self.config
         n, nx, nu = cfg.n_cars, cfg.n_x, cfg.n_u
-        nxi = 2 * nx + nu
         lay = CarObservationLayout(n, self.max_degree)
         sl = lay.slices
         d = self.obs_size = lay.size
-        # the flat readout holds every car's observation in turn: each car's slice, and where its scalars go
-        self._agent_slices = [(a, slice(i * d, (i + 1) * d)) for i, a in enumerate(self.possible_agents)]
-        self._scalar_index = np.array([i * d + j for i in range(n) for j in range(lay.scalars.start, lay.scalars.stop)])
+        i_u, i_scalars = nx, nx + nu  # where u and the scalars start in g
+        zero, one = i_scalars + 3, i_scalars + 4
+        readout = np.zeros((2 * nx + nu, one + 1))
+        for j in range(nx):  # x̂_j = x_j + e_j
+            readout[j, j] = readout[nx + nu + j, j] = X_SCALE
+        for j in range(nu):
+            readout[nx + j, i_u + j] = U_SCALE
+        bias = np.zeros(one + 1)
+        bias[one] = 1.0
         m_all = self.n_topologies
-        maps = np.zeros((m_all, nxi, n * d))
-        const = np.zeros((m_all, n, d))
+        index = np.full((m_all, n, d), zero, dtype=np.intp)
         for mask in range(m_all):
-            lab = np.zeros(n, dtype=int)
-            lab[:] = self.model.labels[mask]
+            lab = self.model.labels[mask]
             for i in range(n):
-                base = i * d
+                row = index[mask, i]
 
-                def put_car(j: int, block: slice, i_base: int = base, mask: int = mask) -> None:
-                    col0 = i_base + block.start
-                    for s in range(3):  # x̂_j = x_j + e_j
-                        maps[mask, 3 * j + s, col0 + s] = X_SCALE
-                        maps[mask, nx + nu + 3 * j + s, col0 + s] = X_SCALE
-                    maps[mask, nx + j, col0 + 3] = U_SCALE
+                def put_car(j: int, block: slice, row: np.ndarray = row) -> None:
+                    row[block.start : block.start + 3] = range(3 * j, 3 * j + 3)
+                    row[block.start + 3] = i_u + j
 
                 put_car(i, sl["own"])
+                row[lay.scalars] = range(i_scalars, i_scalars + 3)
                 for j in range(n):
                     if lab[j] == lab[i]:
                         put_car(j, lay.car_block(j))
-                        const[mask, i, sl["members"].start + j] = 1.0
-                const[mask, i, sl["id"].start + i] = 1.0
+                        row[sl["members"].start + j] = one
+                row[sl["id"].start + i] = one
                 for slot, k in enumerate(self._own_links[i]):
-                    const[mask, i, sl["links"].start + slot] = float(mask >> k & 1)
+                    if mask >> k & 1:
+                        row[sl["links"].start + slot] = one
         b = self.options.diverge_bound
         low = np.zeros(d)
         high = np.ones(d)
@@ -232,18 +237,18 @@ class PlatoonParallelEnv(ParallelEnv):
             low[sl[name]], high[sl[name]] = box.low[g_sl[name]][0], box.high[g_sl[name]][0]
         high[sl["time"]] = box.high[g_sl["time"]][0]
         self._obs_low, self._obs_high = low, high
-        return maps, const.reshape(m_all, n * d)
+        self._i_scalars = i_scalars
+        return readout, bias, index
 
     # ------------------------------------------------------------- helpers
-    def _observations(self, linear: np.ndarray, rho: float, k: int) -> dict[str, np.ndarray]:
-        """Every car's observation from the readout ``ξ @ maps[mask] + const[mask]`` of the state with ``ρ``
-        and step ``k``."""
-        linear[self._scalar_index] = (
-            rho * RHO_SCALE,
-            math.log(rho + 1e-12) / 16.0,
-            k / self.horizon_steps,
-        ) * self._n_cars
-        return {a: linear[s] for a, s in self._agent_slices}
+    def _observations(self, g: np.ndarray, mask: int, rho: float, k: int) -> dict[str, np.ndarray]:
+        """Every car's observation under topology ``mask``, from the readout ``g`` of the state
+        (`_build_observation_index`) with ``ρ`` and step ``k``."""
+        i = self._i_scalars
+        g[i] = rho * RHO_SCALE
+        g[i + 1] = math.log(rho + 1e-12) / 16.0
+        g[i + 2] = k / self.horizon_steps
+        return dict(zip(self.possible_agents, g[self._obs_index[mask]]))
 
     def topology_of(self, actions: dict[str, Any]) -> int:
         """The link bitmask the cars' requests give under ``link_rule``."""
@@ -258,19 +263,21 @@ class PlatoonParallelEnv(ParallelEnv):
         if len(actions) != len(rows):
             extra = sorted(set(actions) - set(self.possible_agents), key=str)
             raise ActionError(f"actions: unknown agent(s) {extra}; agents are {self.possible_agents}")
-        # every car's request as one integer of its d bits: (0/1, ...) tuples by value
-        codes = self._request_codes
-        key = 0
+        # the common case: every row a 0/1 sequence (or array) of length d, looked up by value
+        d = self.max_degree
+        flat: list[Any] = []
         try:
-            for shift, row in zip(self._code_shifts, rows):
+            for row in rows:
                 bits = row.tolist() if type(row) is np.ndarray else row
-                code = codes.get(tuple(bits)) if type(bits) in _ROWS else None
-                if code is None:
+                if type(bits) not in _ROWS or len(bits) != d:
                     return self._topology_of_rows(rows)
-                key |= code << shift
+                flat += bits
+            key = tuple(flat)
+            table = self._mask_of_bits
+            mask = table.get(key) if table is not None else (self._mask_of_requests(key) if _BITS >= set(key) else None)
         except TypeError:  # a nested row: not hashable
             return self._topology_of_rows(rows)
-        return self._mask_of_key(key)
+        return self._topology_of_rows(rows) if mask is None else mask
 
     def _topology_of_rows(self, rows: list[Any]) -> int:
         """`topology_of` for rows not given as 0/1 sequences of the right length: each is checked
@@ -280,22 +287,14 @@ class PlatoonParallelEnv(ParallelEnv):
                 raise ActionError(
                     f"actions[{agent!r}]: expected an element of {self.action_spaces[agent]} but found {row!r}"
                 )
-        key = 0
-        for shift, row in zip(self._code_shifts, rows):
-            key |= self._request_codes[tuple(np.asarray(row).astype(int).tolist())] << shift
-        return self._mask_of_key(key)
+        return self._mask_of_requests(tuple(b for row in rows for b in np.asarray(row).astype(int).tolist()))
 
-    def _mask_of_key(self, key: int) -> int:
-        """The link bitmask of the packed request codes ``key``: from the table when there is one."""
-        return self._mask_of_codes[key] if self._mask_of_codes is not None else self._mask_of_requests(key)
-
-    def _mask_of_requests(self, key: int) -> int:
-        """The link bitmask of the cars' request codes packed in ``key`` (car i's at bit ``d i``)."""
-        d = self.max_degree
+    def _mask_of_requests(self, bits: tuple[int, ...]) -> int:
+        """The link bitmask of the cars' 0/1 requests ``bits`` (car i's d entries at ``d i``)."""
         both = self.link_rule == "both"
         mask = 0
-        for bit, (ca, sa), (cb, sb) in self._slot_list:
-            ra, rb = key >> (d * ca + sa) & 1, key >> (d * cb + sb) & 1
+        for bit, ia, ib in self._link_requests:
+            ra, rb = bits[ia], bits[ib]
             if (ra and rb) if both else (ra or rb):
                 mask |= bit
         return mask
@@ -323,7 +322,7 @@ class PlatoonParallelEnv(ParallelEnv):
         top, rho = int(c.topology[0]), float(c.rho[0])
         cert = (self._certificate_bounds(), True) if self.options.info_certificate else None
         zeros = [0.0] * self.config.n_cars
-        return self._observations(c.read(0), rho, int(c.k[0])), self._infos(
+        return self._observations(c.read(0), top, rho, int(c.k[0])), self._infos(
             step_info(self._labels, top, rho, certificate=cert), zeros
         )
 
@@ -369,7 +368,7 @@ class PlatoonParallelEnv(ParallelEnv):
             )
         res = c.advance_one(mask, dist, car_costs=True, charged=None if charged == mask else charged)
         _, _, _, jx, je, comm, total, diverged, truncated, rho, k, outputs, car, _, _ = res
-        obs = self._observations(outputs, rho, k)
+        obs = self._observations(outputs, mask, rho, k)
         self.topology_history.append(mask)
         agents = self.agents
         # the divergence penalty is shared equally and charges no link cost
