@@ -260,7 +260,7 @@ class PlatoonCore:
                 f"diverge_bound = {self.diverge_bound:g}" + (f" (row {int(idx[i])})" if self.num_rows > 1 else "")
             )
         if rho0 is None:
-            rho = np.einsum("ki,ij,kj->k", e, self.pbold, e)
+            rho = np.vecdot(e @ self.pbold, e)  # row by row the numbers of the one-row e.dot(𝐏).dot(e)
         else:
             rho = np.broadcast_to(np.asarray(rho0, dtype=float), (r,))
             if not np.all(np.isfinite(rho) & (rho >= 0)):

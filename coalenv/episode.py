@@ -150,7 +150,7 @@ def draw_initial_uniforms(rng: np.random.Generator, config: PlatoonConfig, out: 
     when given: the same numbers)."""
     if out is None:
         return rng.random(4 * config.n_cars)
-    return rng.random(out=out[: 4 * config.n_cars])
+    return rng.random(out=out)
 
 
 @functools.lru_cache(maxsize=64)

@@ -93,3 +93,20 @@ def test_rows_sorted_by_topology_are_a_stable_grouping(rng):
     assert sort_by_topology(np.full(4, 3), 8) == (None, [(3, 0, 4)])
     with pytest.raises(ConfigError, match=r"rows: expected indices in \[0, 3\)"):
         row_indices(np.array([0, 3]), 3)
+
+
+def test_a_batched_reset_gives_every_row_the_rho_of_a_one_row_reset(paper_table, rng):
+    # ρ0 = e0ᵀ𝐏e0 must not depend on how many rows are reset together: vector and single envs agree exactly
+    R = 400
+    nx = paper_table.config.n_x
+    x0, xhat0 = rng.normal(size=(2, R, nx)) * 3.0
+    many = PlatoonCore(paper_table, R, horizon_steps=100)
+    many.reset(None, x0, xhat0)
+    one = PlatoonCore(paper_table, 1, horizon_steps=100)
+    rho = []
+    for i in range(R):
+        one.reset(0, x0[i], xhat0[i])
+        rho.append(one.rho[0])
+    np.testing.assert_array_equal(many.rho, np.array(rho))
+    e = xhat0 - x0
+    np.testing.assert_allclose(many.rho, np.einsum("ki,ij,kj->k", e, one.pbold, e), rtol=1e-13)
