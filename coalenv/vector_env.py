@@ -176,8 +176,8 @@ class PlatoonVectorEnv(VectorEnv):
         a = np.asarray(actions)
         if self.action_format == "discrete":
             ok = a.shape == (self.num_envs,) and a.dtype.kind in "iu"
+            ok = ok and a.min() >= 0 and a.max() < self.n_topologies
             masks = a.astype(np.int64) if ok else None
-            ok = ok and bool(np.all((masks >= 0) & (masks < self.n_topologies)))
         else:
             ok = a.shape == (self.num_envs, self.config.n_links) and bool(np.all((a == 0) | (a == 1)))
             masks = a.astype(np.int64) @ self._weights if ok else None
