@@ -499,13 +499,20 @@ def test_the_tiny_suite_resumes_without_ray_and_is_not_overwritten(tiny_suite, t
         assert (tmp_path / "results" / "suite" / name).read_bytes() == (copy_ / "suite" / name).read_bytes()
 
 
-def test_a_failed_reference_and_unpaired_episodes_are_shown_n_a(tiny_suite, tmp_path):
+@pytest.mark.parametrize(
+    "error",
+    [
+        "ConfigError: policies: hindsight: the bound does not describe this env's episodes",
+        # an error whose text reads like another kind of reason is still a failure
+        "RuntimeError: the disturbance seeds are not paired, not run: no policy in common",
+    ],
+)
+def test_a_failed_reference_and_unpaired_episodes_are_shown_n_a(tiny_suite, tmp_path, error):
     spec, res, out = tiny_suite
     copy_ = tmp_path / "sw"
     shutil.copytree(out, copy_)
     results = copy.deepcopy(res.results)
     bounds = trial_of(res, "bounds", "costly")
-    error = "ConfigError: policies: hindsight: the bound does not describe this env's episodes"
     results[bounds].update(status="failed", metrics=None, error=error)
     # a learner trial whose witness of the pairing ran on other episodes, and one without a witness
     shielded = trial_of(res, "ppo-shield-0.01", "paper")

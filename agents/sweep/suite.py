@@ -37,6 +37,8 @@ LMI = "lmi"
 BOUND = "hindsight"
 #: Per-episode LMI costs of two trials agree to this relative tolerance when they are paired.
 PAIRED_RTOL = 1e-9
+#: The kinds of reason a cell or the bound has no number, as the table names them.
+NOT_RUN, NOT_PAIRED, FAILED, NA = "not run", "not paired", "failed", "n/a"
 
 
 @dataclass
@@ -59,6 +61,8 @@ class Cell:
     episodes: int = 0
     reason: str | None = None
     """Why the cell has no number (``vs_lmi`` None), or a remark (seeds that failed)."""
+    kind: str | None = None
+    """The kind of ``reason``: `NOT_RUN`, `NOT_PAIRED`, `FAILED` or `NA` (set where the reason is made)."""
 
 
 @dataclass
@@ -128,7 +132,9 @@ class _Scenario:
     """The reference trial's evaluation (its LMI switcher's costs are ``lmi``)."""
     bound: np.ndarray | None = None
     bound_reason: str | None = None
+    bound_kind: str | None = None
     reason: str | None = None
+    reason_kind: str | None = None
 
     def unpaired(self, doc: Mapping[str, Any], own: str | None = None) -> str | None:
         """Why ``doc`` is not paired with the reference trial (None: it is): the policies the two
@@ -171,6 +177,7 @@ def suite_table(sweep: Sweep, results: Mapping[str, Mapping[str, Any]], out: Pat
         "lmi_mean": {sc: None if refs[sc].lmi is None else float(refs[sc].lmi.mean()) for sc in scenarios},
         "bound_mean": {sc: None if refs[sc].bound is None else float(refs[sc].bound.mean()) for sc in scenarios},
         "bound_reason": {sc: refs[sc].bound_reason for sc in scenarios},
+        "bound_kind": {sc: refs[sc].bound_kind for sc in scenarios},
         "rows": rows,
         "notes": {v: o["note"] for v, o in sweep.variants.items() if o.get("note") and v in variants},
     }
@@ -192,7 +199,7 @@ def _reference(sc: str, sweep: Sweep, results, docs) -> _Scenario:
     ordered = [t for t in trials if not t.trains] + [t for t in trials if t.trains]
     src = next((t for t in ordered if docs[t.id] is not None and LMI in docs[t.id]["policies"]), None)
     if src is None:
-        ref.reason = "no trial of the scenario finished"
+        ref.reason, ref.reason_kind = "no trial of the scenario finished", FAILED
         return ref
     ref.lmi, ref.doc = _totals(docs[src.id], LMI), docs[src.id]
     with_bound = [t for t in trials if BOUND in t.policies]
@@ -202,13 +209,16 @@ def _reference(sc: str, sweep: Sweep, results, docs) -> _Scenario:
         if why is None:
             ref.bound = _totals(docs[done.id], BOUND, "lower_bound")
         else:
-            ref.bound_reason = f"trial {done.id}: {why}"
+            ref.bound_reason, ref.bound_kind = f"trial {done.id}: {why}", NOT_PAIRED
     elif with_bound:
         r = results[with_bound[0].id]
         ref.bound_reason = f"trial {with_bound[0].id} {r['status']}: {_first_line(r.get('error'))}"
+        ref.bound_kind = FAILED
     else:  # the variant that has the bound is not run here, or none has it
         has = [v for v, o in sweep.variants.items() if BOUND in (o.get("policies") or [])]
-        ref.bound_reason = _absent(sweep, has[0]) if has else f"no trial evaluates {BOUND}"
+        ref.bound_reason, ref.bound_kind = (
+            (_absent(sweep, has[0]), NOT_RUN) if has else (f"no trial evaluates {BOUND}", NA)
+        )
     return ref
 
 
@@ -233,33 +243,36 @@ def _learner_row(name, trials: list[Trial], scenarios, refs, results, docs, abse
         mine = [t for t in trials if t.scenario == sc]
         ref = refs[sc]
         if not mine:
-            cells[sc] = Cell(reason=absent)
+            cells[sc] = Cell(reason=absent, kind=NOT_RUN)
             continue
         if ref.lmi is None:
-            cells[sc] = Cell(planned=len(mine), reason=ref.reason)
+            cells[sc] = Cell(planned=len(mine), reason=ref.reason, kind=ref.reason_kind)
             continue
-        costs, seeds, why = [], [], []
+        costs, seeds, why, kinds = [], [], [], set()
         for t in mine:
             doc = docs[t.id]
             if doc is None:
                 r = results.get(t.id) or {}
                 why.append(f"seed {t.seed} {r.get('status', 'not run')}: {_first_line(r.get('error'))}")
+                kinds.add(FAILED)
                 continue
             model = next(iter(doc["policies"]))  # the trained model comes first
             unpaired = ref.unpaired(doc, model)
             if unpaired is not None:
                 why.append(f"seed {t.seed}: {unpaired}")
+                kinds.add(NOT_PAIRED)
                 continue
             costs.append(_totals(doc, model))
             seeds.append(t.seed)
+        kind = NOT_PAIRED if NOT_PAIRED in kinds else (FAILED if kinds else None)
         if not costs:
-            cells[sc] = Cell(planned=len(mine), reason="; ".join(why))
+            cells[sc] = Cell(planned=len(mine), reason="; ".join(why), kind=kind)
             continue
         cell = _cell(np.vstack(costs), ref)
         cell.seeds, cell.planned = seeds, len(mine)
         lmi_mean = float(ref.lmi.mean())
         cell.per_seed = [(s, 100.0 * float((c - ref.lmi).mean()) / lmi_mean) for s, c in zip(seeds, costs)]
-        cell.reason = "; ".join(why) or None
+        cell.reason, cell.kind = "; ".join(why) or None, kind
         cells[sc] = cell
     return Row(name, "learner", cells)
 
@@ -270,17 +283,21 @@ def _reference_row(name: str, sweep: Sweep, scenarios, refs, results, docs, abse
         ref = refs[sc]
         trials = [t for t in sweep.trials if t.scenario == sc and not t.trains and name in t.policies]
         if not trials:
-            cells[sc] = Cell(reason=absent)
+            cells[sc] = Cell(reason=absent, kind=NOT_RUN)
             continue
         done = next((t for t in trials if docs[t.id] is not None), None)
         if done is None:
             r = results.get(trials[0].id) or {}
-            cells[sc] = Cell(planned=1, reason=f"{r.get('status', 'not run')}: {_first_line(r.get('error'))}")
+            reason = f"{r.get('status', 'not run')}: {_first_line(r.get('error'))}"
+            cells[sc] = Cell(planned=1, reason=reason, kind=FAILED)
             continue
         doc = docs[done.id]
-        unpaired = ref.reason if ref.lmi is None else ref.unpaired(doc)
+        if ref.lmi is None:
+            cells[sc] = Cell(planned=1, reason=ref.reason, kind=ref.reason_kind)
+            continue
+        unpaired = ref.unpaired(doc)
         if unpaired is not None:
-            cells[sc] = Cell(planned=1, reason=unpaired)
+            cells[sc] = Cell(planned=1, reason=unpaired, kind=NOT_PAIRED)
             continue
         cell = _cell(_totals(doc, name)[None, :], ref)
         cell.planned = 1
@@ -295,21 +312,12 @@ def _pct(x: float | None, fmt: str = "+.2f") -> str:
     return "-" if x is None else format(x, fmt)
 
 
-def reason_kind(reason: str) -> str:
-    """The word a table cell shows for ``reason``: not run, not paired, failed or n/a."""
-    if reason.startswith("not run") or reason == "not in the sweep":
-        return "not run"
-    if "not paired" in reason or "no policy in common" in reason:
-        return "not paired"
-    return "failed" if "failed" in reason or "not run" in reason or "finished" in reason else "n/a"
-
-
 def cell_text(c: Cell, label: str | None = None) -> str:
     """``vs LMI [95 % CI] / regret`` (all in %), or ``n/a (kind, label)``: ``label`` names the
     cell's reason in the remarks below the table (the reason itself when None)."""
     why = c.reason if label is None else label
     if c.vs_lmi is None:
-        return f"n/a ({reason_kind(c.reason)}, {why})" if c.reason else "n/a"
+        return f"n/a ({c.kind or NA}, {why})" if c.reason else "n/a"
     ci = "" if c.ci is None else f" [{c.ci[0]:+.2f}, {c.ci[1]:+.2f}]"
     reg = "n/a" if c.regret is None else f"{c.regret:+.2f}"
     seeds = f" ({len(c.seeds)}/{c.planned} seeds, {why})" if c.seeds and len(c.seeds) < c.planned else ""
@@ -362,11 +370,11 @@ def markdown_suite(table: Mapping[str, Any], header: str = "") -> str:
         where.setdefault(reason, []).append(what)
         return labels.setdefault(reason, f"R{len(labels) + 1}")
 
-    means, why = table["bound_mean"], table["bound_reason"]
+    means, why, kinds = table["bound_mean"], table["bound_reason"], table["bound_kind"]
     bound = [
         f"{means[sc]:.1f}"
         if means[sc] is not None
-        else f"n/a ({reason_kind(why[sc])}, {label(why[sc], f'the bound on {sc}')})"
+        else f"n/a ({kinds[sc] or NA}, {label(why[sc], f'the bound on {sc}')})"
         for sc in scs
     ]
     lines.append(f"| free bound `{BOUND}`: mean lower bound | " + " | ".join(bound) + " |")
@@ -484,6 +492,7 @@ def write_suite(sweep: Sweep, results: Mapping[str, Mapping[str, Any]], out: Pat
         "lmi_mean": table["lmi_mean"],
         "bound_mean": table["bound_mean"],
         "bound_reason": table["bound_reason"],
+        "bound_kind": table["bound_kind"],
         "rows": [
             {"name": r.name, "kind": r.kind, "cells": {sc: vars(c) for sc, c in r.cells.items()}} for r in table["rows"]
         ],
