@@ -109,6 +109,20 @@ def check_scenario(name: Any) -> str:
     return scenarios.get(name).name
 
 
+def run_scenario(env_id: str, given: Any = None, asked: Any = None) -> str:
+    """The scenario of a run: ``asked`` (the command line's), else ``given`` (the run config's),
+    else the one ``env_id`` names, else the paper's. Raises `ConfigError` when two of them differ."""
+    if asked is not None and given is not None and check_scenario(asked) != check_scenario(given):
+        raise ConfigError(
+            f"scenario: {check_scenario(asked)!r} was asked for but the run config says {check_scenario(given)!r}"
+        )
+    named = split_env_id(env_id)[1]
+    scenario = check_scenario(next((x for x in (asked, given, named) if x is not None), DEFAULT_SCENARIO))
+    if named is not None and named != scenario:
+        raise ConfigError(f"scenario: {env_id} is the scenario {named!r} but the run config says scenario {scenario!r}")
+    return scenario
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """What a run is made of: the env, the scenario, the platoon and the env options (``config.yml``).
@@ -129,14 +143,8 @@ class RunConfig:
         from coalenv import scenarios
         from coalenv.switching import check_budget
 
-        base, named = split_env_id(self.env_id)
-        scenario = DEFAULT_SCENARIO if self.scenario is None and named is None else self.scenario
-        scenario = check_scenario(named if scenario is None else scenario)
-        if named is not None and named != scenario:
-            raise ConfigError(
-                f"scenario: {self.env_id} is the scenario {named!r} but the run config says scenario {scenario!r}"
-            )
-        object.__setattr__(self, "env_id", base)
+        scenario = run_scenario(self.env_id, self.scenario)
+        object.__setattr__(self, "env_id", split_env_id(self.env_id)[0])
         object.__setattr__(self, "scenario", scenario)
         s = scenarios.get(scenario)
         if self.platoon is None:
@@ -170,12 +178,7 @@ class RunConfig:
         platoon = mapping("platoon", data.get("platoon"))
         check_keys(PlatoonConfig, platoon)
         eid = check_env_id(env_id or data.get("env_id", SINGLE_AGENT_ID))
-        named = split_env_id(eid)[1]
-        given = data.get("scenario")
-        if scenario is not None and given is not None and check_scenario(scenario) != check_scenario(given):
-            asked, says = check_scenario(scenario), check_scenario(given)
-            raise ConfigError(f"scenario: {asked!r} was asked for but the run config says {says!r}")
-        name = check_scenario(next((x for x in (scenario, given, named) if x is not None), DEFAULT_SCENARIO))
+        name = run_scenario(eid, data.get("scenario"), scenario)
         s = scenarios.get(name)
         return cls(
             eid,
@@ -283,6 +286,7 @@ __all__ = [
     "check_env_id",
     "check_name",
     "check_scenario",
+    "run_scenario",
     "scenario_env_ids",
     "scenario_platoon_fields",
     "split_env_id",
