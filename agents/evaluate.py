@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from coalenv.errors import ConfigError, MissingFileError
+from coalenv.topology import mask_to_action
 from coalenv.validate import integer
 
 from .common import (
@@ -147,10 +148,9 @@ class HindsightRunner:
         space = env.action_space
         env.reset(seed=seed, options=opts)
         total = 0.0
-        discrete = isinstance(space, gym.spaces.Discrete)
+        fmt, n_links = ("discrete", 0) if isinstance(space, gym.spaces.Discrete) else ("multibinary", space.n)
         for top in schedule:
-            action = int(top) if discrete else np.array([(int(top) >> i) & 1 for i in range(space.n)])
-            _, _, te, tr, info = env.step(action)
+            _, _, te, tr, info = env.step(mask_to_action(top, fmt, n_links))
             total += info["cost_total"]
             if te or tr:
                 break

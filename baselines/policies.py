@@ -18,7 +18,7 @@ from coalenv.errors import ConfigError, ConfigTypeError
 from coalenv.gains import GainTable
 from coalenv.observation import ObservationLayout
 from coalenv.switching import SwitchingRule
-from coalenv.topology import check_mask, n_topologies
+from coalenv.topology import check_mask, mask_to_action, n_topologies
 
 ACTION_FORMATS = ("discrete", "multibinary")
 
@@ -55,10 +55,7 @@ class Policy:
         raise NotImplementedError
 
     def _format(self, masks: np.ndarray) -> np.ndarray:
-        if self.action_format == "discrete":
-            return masks.astype(np.int64)
-        bits = (masks[..., None] >> np.arange(self.config.n_links)) & 1
-        return bits.astype(np.int8)
+        return mask_to_action(np.asarray(masks), self.action_format, self.config.n_links)
 
     def predict(
         self,

@@ -138,7 +138,8 @@ class PlatoonParallelEnv(ParallelEnv):
         # every request at once -> link bitmask, when the table stays small (4096 entries)
         self._mask_of_bits = None
         if d * n <= 12:
-            self._mask_of_bits = {bits: self._mask_of_requests(bits) for bits in itertools.product((0, 1), repeat=d * n)}
+            every = itertools.product((0, 1), repeat=d * n)
+            self._mask_of_bits = {bits: self._mask_of_requests(bits) for bits in every}
         self.model = g.model
         readout, bias, self._obs_index = self._build_observation_index()
         self._obs_index = list(self._obs_index)  # one row per topology: indexing a list is cheaper
@@ -187,7 +188,8 @@ class PlatoonParallelEnv(ParallelEnv):
         ``g = [x̂ (× 1/4), u (× 1/8), ρ, log ρ, time, 0, 1]`` is the core's readout of the
         next state (a linear map of ξ and a constant; the three scalars are filled in
         per step). Returns the readout ``(7N, G)``, its constant ``(G,)`` and, per
-        topology, the positions in ``g`` of every car's observation, ``(2^L, N, d)``; sets the observation layout's size and bounds.
+        topology, the positions in ``g`` of every car's observation, ``(2^L, N, d)``; sets the
+        observation layout's size and bounds.
         """
         cfg = self.config
         n, nx, nu = cfg.n_cars, cfg.n_x, cfg.n_u

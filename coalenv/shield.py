@@ -25,6 +25,7 @@ import numpy as np
 
 from .errors import ConfigTypeError
 from .switching import budget_allows, check_budget
+from .topology import mask_to_action
 
 #: Keys the shield adds to every reset's and step's info.
 SHIELD_INFO_KEYS = ("shielded", "shield_r0", "shield_budget_spent", "shield_budget_left")
@@ -106,10 +107,7 @@ class CertificateShield(gym.Wrapper):
         current = base.state["topology"]
         safe, spent = budget_allows(float(r[current]), float(r[requested]), self._spent, self.budget, self._r0)
         applied = requested if safe else current
-        if base.action_format == "multibinary":
-            act: Any = ((applied >> np.arange(base.config.n_links)) & 1).astype(np.int8)
-        else:
-            act = int(applied)
+        act = mask_to_action(applied, base.action_format, base.config.n_links)
         obs, reward, terminated, truncated, info = self.env.step(act)
         self._spent = spent
         info["requested_topology"] = requested

@@ -49,6 +49,16 @@ def check_mask(mask: int, config: PlatoonConfig) -> int:
     return int(mask)
 
 
+def mask_to_action(masks, action_format: str, n_links: int):
+    """The action of ``action_format`` that asks for the link bitmask(s) ``masks``: the mask
+    itself (``"discrete"``: an int, or an int64 array for an array of masks) or its bits,
+    link 0 first (``"multibinary"``: int8, one more axis of length ``n_links``)."""
+    m = np.asarray(masks, dtype=np.int64)
+    if action_format == "discrete":
+        return int(m) if m.ndim == 0 else m
+    return ((m[..., None] >> np.arange(n_links)) & 1).astype(np.int8)
+
+
 def coalition_labels(mask: int, config: PlatoonConfig) -> np.ndarray:
     """Label per car (0-based array of length N): cars share a label iff connected.
 

@@ -110,3 +110,21 @@ def test_coalitions_are_connected_components(gm):
     for r in range(len(o["xi"])):
         for c in range(len(o["xi"])):
             assert m[r, c] == (ref[o["xi"][r]] == ref[o["xi"][c]])
+
+
+def test_mask_to_action_round_trips_through_both_action_formats():
+    from gymnasium import spaces
+
+    from coalenv.env import action_to_mask
+    from coalenv.topology import mask_to_action
+
+    weights = 1 << np.arange(3)
+    for mask in range(8):
+        bits = mask_to_action(mask, "multibinary", 3)
+        assert bits.dtype == np.int8 and bits.tolist() == [mask & 1, mask >> 1 & 1, mask >> 2 & 1]
+        assert action_to_mask(bits, spaces.MultiBinary(3), weights) == mask
+        assert mask_to_action(mask, "discrete", 3) == mask and type(mask_to_action(mask, "discrete", 3)) is int
+    masks = np.array([[0, 5], [7, 2]])
+    assert mask_to_action(masks, "multibinary", 3).shape == (2, 2, 3)
+    np.testing.assert_array_equal(mask_to_action(masks, "multibinary", 3) @ weights, masks)
+    np.testing.assert_array_equal(mask_to_action(masks, "discrete", 3), masks)
