@@ -23,7 +23,7 @@ from .config import PAPER_ACCEL_ERROR, PAPER_X0, PlatoonConfig, check_keys
 from .core import Disturbance, PlatoonCore
 from .errors import ConfigError, ConfigTypeError, UnknownKeyError
 from .gains import GainTable
-from .links import LinkChannel, certified_within, check_link_model
+from .links import LinkChannel, certified_within, check_link_model, check_no_links_certified
 from .observation import RHO_SCALE, U_SCALE, X_SCALE, ObservationLayout
 
 LEADER_PROFILES = ("none", "brake", "sine", "random")
@@ -301,11 +301,7 @@ def link_channel(opts: EnvOptions, valid: np.ndarray, n_links: int) -> tuple[Lin
     if opts.link_loss <= 0:
         return None, []
     within = certified_within(valid)
-    if within[0] < 0:
-        raise ConfigError(
-            f"link_loss: links can fail ({opts.link_loss:g}) but the design dropped the topology without links, "
-            "which a platoon whose links are all down must apply"
-        )
+    check_no_links_certified(within[0] >= 0, f"link_loss: links can fail ({opts.link_loss:g})")
     return LinkChannel(opts.link_loss, opts.link_burst, n_links), within.tolist()
 
 

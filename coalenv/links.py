@@ -95,4 +95,14 @@ def certified_within(valid: np.ndarray) -> np.ndarray:
     return out
 
 
-__all__ = ["LinkChannel", "check_link_model", "certified_within"]
+def check_no_links_certified(certified: bool, what: str) -> None:
+    """Raise `ConfigError`, led by ``what`` (the input that lets links be down), unless the
+    topology without links is certified: a platoon whose links are all down must apply it."""
+    if not certified:
+        raise ConfigError(
+            f"{what} but the design dropped the topology without links, "
+            "which a platoon whose links are all down must apply"
+        )
+
+
+__all__ = ["LinkChannel", "check_link_model", "check_no_links_certified", "certified_within"]

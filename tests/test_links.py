@@ -161,3 +161,22 @@ def test_vector_and_pettingzoo_envs_fail_the_same_links_as_single_envs():
 def test_lossy_envs_pass_the_checkers():
     check_env(gym.make("coalenv/Platoon-v0", **LOSSY).unwrapped, skip_render_check=True)
     parallel_api_test(coalenv.parallel_env(**LOSSY), num_cycles=30)
+
+
+def test_links_that_can_fail_need_the_topology_without_links(paper_table):
+    import dataclasses
+
+    no_l0 = dataclasses.replace(
+        paper_table, gains={m: g for m, g in paper_table.gains.items() if m != 0}, dropped={0: "test"}
+    )
+    msg = r"link_loss: links can fail \(0\.3\) but the design dropped the topology without links, which a platoon"
+    for make in (
+        lambda: gym.make("coalenv/Platoon-v0", gain_table=no_l0, **LOSSY),
+        lambda: gym.make_vec(
+            "coalenv/Platoon-v0", num_envs=2, vectorization_mode="vector_entry_point", gain_table=no_l0, **LOSSY
+        ),
+        lambda: coalenv.parallel_env(gain_table=no_l0, **LOSSY),
+    ):
+        with pytest.raises(ConfigError, match=msg):
+            make()
+    gym.make("coalenv/Platoon-v0", gain_table=no_l0)  # reliable links never fall back to it

@@ -11,6 +11,7 @@ from ..core import Disturbance, PlatoonCore
 from ..episode import EnvOptions, certificate_bounds, make_options
 from ..errors import ConfigError, ConfigTypeError
 from ..gains import GainTable
+from ..links import check_no_links_certified
 from .certificate import certificate_allows, certificate_budget
 from .model import model_of
 from .results import Replay
@@ -85,11 +86,7 @@ def check_links_up(table: GainTable, links_up, periods: int) -> tuple[int, ...] 
     up = tuple(int(u) for u in arr)
     if all(u == every for u in up):
         return None
-    if 0 not in table:
-        raise ConfigError(
-            "links_up: links are down in some period but the design dropped the topology without links, "
-            "which a platoon whose links are all down must apply"
-        )
+    check_no_links_certified(0 in table, "links_up: links are down in some period")
     return up
 
 
