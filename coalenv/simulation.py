@@ -142,14 +142,6 @@ class EnvModel:
         return self.amat.shape[1]
 
 
-def car_gramians(amat: np.ndarray, steps: int, weights: np.ndarray, owner: np.ndarray, n_cars: int) -> np.ndarray:
-    """Every car's own-cost Gramian over ``steps`` plant steps, ``(N, nξ, nξ)``:
-    ``Σ_{j<T} ξ_jᵀ diag(w_c) ξ_j = ξ_0ᵀ G_c ξ_0`` with ``w_c`` the stage weights of the
-    variables car ``c`` owns (`coalenv.closedloop.PeriodStack` of the one topology)."""
-    zero = np.zeros(amat.shape[0])
-    return PeriodStack.build(np.asarray(amat, dtype=float)[None], steps, zero, zero, weights, owner, n_cars).Gcar[0]
-
-
 class _TableKey:
     """A gain table as a cache key: equal for tables with the same gains and config."""
 

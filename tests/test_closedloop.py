@@ -89,12 +89,17 @@ def test_switching_run_by_jumps_equals_step_loop(paper_table):
 
 
 def test_car_gramians_are_each_cars_period_gramian_and_add_up_to_the_whole():
-    """`car_gramians` (one pass over the powers) against `PeriodJump` with each car's weights alone."""
-    from coalenv.closedloop import PeriodJump, closed_loop_matrix, cost_weights, masked_plant
+    """Every car's own-cost Gramian of `PeriodStack` (one pass over the powers, of one topology) against
+    `PeriodJump` with each car's weights alone."""
+    from coalenv.closedloop import PeriodJump, PeriodStack, closed_loop_matrix, cost_weights, masked_plant
     from coalenv.gains import design_gains
     from coalenv.model import plant
-    from coalenv.simulation import EnvModel, car_gramians
+    from coalenv.simulation import EnvModel
     from coalenv.topology import masks as topology_masks
+
+    def car_gramians(amat, steps, weights, owner, n_cars):
+        zero = np.zeros(amat.shape[0])
+        return PeriodStack.build(amat[None], steps, zero, zero, weights, owner, n_cars).Gcar[0]
 
     table = design_gains()
     cfg = table.config
