@@ -6,7 +6,8 @@ Measures, as medians over interleaved repeats (each repeat one fresh process per
 - `gym.make("coalenv/Platoon-v0")` step rate against `gym.make("CartPole-v1")`, both given
   the action as a numpy integer, as SB3, Tianshou and TorchRL pass it (target >= 1.0x);
 - the native vector env with 1024 envs in env-decisions/s, with random topologies
-  (target >= 4M/s) and with one topology for every env;
+  (target >= 4M/s) and with one topology for every env, and its simulation core alone
+  (`PlatoonCore.advance` of the 1024 rows, random topologies: what the env adds is the rest);
 - the PettingZoo parallel env step rate against Platoon-v0 (target >= 0.5x);
 - the memory of 1024 envs (tracemalloc peak, this tree only).
 
@@ -80,9 +81,28 @@ def measure(tree: str, n: int) -> dict[str, float]:
     }
     venv = gym.make_vec("coalenv/Platoon-v0", num_envs=K, vectorization_mode="vector_entry_point")
     rng = np.random.default_rng(0)
-    out["vec_rand"] = vector(venv, [rng.integers(0, 8, size=K) for _ in range(60)])
+    rand = [rng.integers(0, 8, size=K) for _ in range(60)]
+    out["vec_rand"] = vector(venv, rand)
     out["vec_one"] = vector(venv, [np.full(K, 7) for _ in range(60)])
+    core = getattr(venv.unwrapped, "core", None)  # the simulation core (trees before it have none)
+    if core is not None:
+        venv.reset(seed=0)
+        out["core_rand"] = advance(core, rand)
     return out
+
+
+def advance(core, masks: list) -> float:
+    """``PlatoonCore.advance`` of every row, in decisions/s: episodes of 20 periods, each from the
+    same initial states (so that the states do not decay into subnormal numbers)."""
+    x0, xhat0 = core.xi[:, : core.config.n_x].copy(), core.xhat().copy()
+    spent = 0.0
+    for j in range(0, len(masks), 20):
+        core.reset(None, x0, xhat0)
+        t0 = time.perf_counter()
+        for m in masks[j : j + 20]:
+            core.advance(m)
+        spent += time.perf_counter() - t0
+    return len(masks) * core.num_rows / spent
 
 
 def memory(tree: str) -> float:
@@ -157,6 +177,18 @@ def main() -> None:
             (name, "Platoon-v0 / CartPole-v1", f"{ratio_med(name, 'ours', 'cart'):.2f}x", ">= 1.0x"),
             (name, "vector env, 1024 envs, random topologies", f"{med(name, 'vec_rand'):,.0f} decisions/s", ">= 4M/s"),
             (name, "vector env, 1024 envs, one topology", f"{med(name, 'vec_one'):,.0f} decisions/s", ""),
+            *(
+                [
+                    (
+                        name,
+                        "its core alone (PlatoonCore.advance), random topologies",
+                        f"{med(name, 'core_rand'):,.0f} decisions/s",
+                        "",
+                    )
+                ]
+                if all("core_rand" in r for r in runs[name])
+                else []
+            ),
             (name, "PettingZoo parallel env step", f"{med(name, 'pz'):,.0f} steps/s", ""),
             (name, "PettingZoo / Platoon-v0", f"{ratio_med(name, 'pz', 'ours'):.2f}x", ">= 0.5x"),
         ]
