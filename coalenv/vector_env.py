@@ -149,8 +149,8 @@ class PlatoonVectorEnv(VectorEnv):
             else:  # each env's own draw, written in place
                 u = np.empty((idx.size, 4 * cfg.n_cars))
                 rngs = self._rngs
-                for j, i in enumerate(idx.tolist()):
-                    draw_initial_uniforms(rngs[i], cfg, u[j])
+                for i, row in zip(idx.tolist(), u):
+                    draw_initial_uniforms(rngs[i], cfg, row)
                 given = initial_from_uniforms(u, cfg, self.options)
         self.core.reset(idx, given[0], given[1])
         if self._links is not None:
