@@ -299,7 +299,7 @@ class PlatoonCore:
         if self.readout is None:
             raise ConfigError("read: this core was built without a readout")
         if isinstance(rows, (int, np.integer)):
-            return self._z[rows].dot(self._readout_z[self.topology[rows]])
+            return self._z_rows[rows].dot(self._readout_z[self.topology.item(rows)])
         idx = kernels.row_indices(rows, self.num_rows)
         groups = kernels.topology_groups(*kernels.sort_by_topology(self.topology[idx], self.n_topologies))
         return kernels.affine_readout(self._z[idx], groups, self._readout_z)

@@ -272,7 +272,7 @@ class PlatoonEnv(gym.Env):
 
     def _obs(self) -> np.ndarray:
         c = self.core
-        return self._finish_obs(c.read(0), float(c.rho[0]), int(c.k[0]))
+        return self._finish_obs(c.read(0), c.rho.item(0), c.k.item(0))
 
     @property
     def state(self) -> dict[str, Any]:
@@ -291,7 +291,7 @@ class PlatoonEnv(gym.Env):
         self._done = False
         self.topology_history = []
         c = self.core
-        top, rho = int(c.topology[0]), float(c.rho[0])
+        top, rho = c.topology.item(0), c.rho.item(0)
         cert = None
         if self.options.info_certificate:
             cert = (self.certificate_bounds(), True)
