@@ -6,8 +6,10 @@ Measures, as medians over interleaved repeats (each repeat one fresh process per
 - `gym.make("coalenv/Platoon-v0")` step rate against `gym.make("CartPole-v1")`, both given
   the action as a numpy integer, as SB3, Tianshou and TorchRL pass it (target >= 1.0x);
 - the native vector env with 1024 envs in env-decisions/s, with random topologies
-  (target >= 4M/s) and with one topology for every env, and its simulation core alone
-  (`PlatoonCore.advance` of the 1024 rows, random topologies: what the env adds is the rest);
+  (target >= 4M/s) and with one topology for every env, its simulation core alone
+  (`PlatoonCore.advance` of the 1024 rows, random topologies) and the core's arithmetic alone
+  (`coalenv.kernels`: the sort by topology, the products, the quadratic forms, the scatter), so
+  that the table shows what the core's rules and the env's observations and infos add;
 - the PettingZoo parallel env step rate against Platoon-v0 (target >= 0.5x);
 - the memory of 1024 envs (tracemalloc peak, this tree only).
 
@@ -88,7 +90,24 @@ def measure(tree: str, n: int) -> dict[str, float]:
     if core is not None:
         venv.reset(seed=0)
         out["core_rand"] = advance(core, rand)
+        out["kernel_rand"] = arithmetic(core, rand)
     return out
+
+
+def arithmetic(core, masks: list) -> float:
+    """The closed-form period's arithmetic alone (`coalenv.kernels`: the sort by topology, one product
+    per topology, the quadratic forms, the scatter back), in decisions/s, on the core's rows."""
+    from coalenv import kernels
+
+    n, m_all = core.n_xi, core.n_topologies
+    _, _, readout_z = kernels.affine_readout_map(core.readout, core.readout_bias, m_all, n)
+    fused = kernels.batch_matrices(kernels.period_matrices(core.model, readout_z), n)
+    z = kernels.with_one(core.xi)
+    width = readout_z.shape[2]
+    t0 = time.perf_counter()
+    for m in masks:
+        kernels.closed_form_period(z, *kernels.sort_by_topology(m, m_all), fused, width)
+    return len(masks) * core.num_rows / (time.perf_counter() - t0)
 
 
 def advance(core, masks: list) -> float:
@@ -187,6 +206,18 @@ def main() -> None:
                     )
                 ]
                 if all("core_rand" in r for r in runs[name])
+                else []
+            ),
+            *(
+                [
+                    (
+                        name,
+                        "its arithmetic alone (coalenv.kernels), random topologies",
+                        f"{med(name, 'kernel_rand'):,.0f} decisions/s",
+                        "",
+                    )
+                ]
+                if all("kernel_rand" in r for r in runs[name])
                 else []
             ),
             (name, "PettingZoo parallel env step", f"{med(name, 'pz'):,.0f} steps/s", ""),
