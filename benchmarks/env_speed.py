@@ -38,6 +38,11 @@ from pathlib import Path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 K = 1024
+#: The vector env's parts measured on their own: its simulation core, and the core's arithmetic.
+PARTS = (
+    ("core_rand", "its core alone (PlatoonCore.advance)"),
+    ("kernel_rand", "its arithmetic alone (coalenv.kernels)"),
+)
 
 
 def measure(tree: str, n: int) -> dict[str, float]:
@@ -87,10 +92,14 @@ def measure(tree: str, n: int) -> dict[str, float]:
     out["vec_rand"] = vector(venv, rand)
     out["vec_one"] = vector(venv, [np.full(K, 7) for _ in range(60)])
     core = getattr(venv.unwrapped, "core", None)  # the simulation core (trees before it have none)
-    if core is not None:
+    for key, part in (("core_rand", advance), ("kernel_rand", arithmetic)):
         venv.reset(seed=0)
-        out["core_rand"] = advance(core, rand)
-        out["kernel_rand"] = arithmetic(core, rand)
+        try:
+            out[key] = part(core, rand)
+        except (AttributeError, ImportError, TypeError):
+            # a baseline tree without this core or these kernels: its table leaves the part out
+            if Path(tree).resolve() == ROOT:
+                raise
     return out
 
 
@@ -196,33 +205,12 @@ def main() -> None:
             (name, "Platoon-v0 / CartPole-v1", f"{ratio_med(name, 'ours', 'cart'):.2f}x", ">= 1.0x"),
             (name, "vector env, 1024 envs, random topologies", f"{med(name, 'vec_rand'):,.0f} decisions/s", ">= 4M/s"),
             (name, "vector env, 1024 envs, one topology", f"{med(name, 'vec_one'):,.0f} decisions/s", ""),
-            *(
-                [
-                    (
-                        name,
-                        "its core alone (PlatoonCore.advance), random topologies",
-                        f"{med(name, 'core_rand'):,.0f} decisions/s",
-                        "",
-                    )
-                ]
-                if all("core_rand" in r for r in runs[name])
-                else []
-            ),
-            *(
-                [
-                    (
-                        name,
-                        "its arithmetic alone (coalenv.kernels), random topologies",
-                        f"{med(name, 'kernel_rand'):,.0f} decisions/s",
-                        "",
-                    )
-                ]
-                if all("kernel_rand" in r for r in runs[name])
-                else []
-            ),
             (name, "PettingZoo parallel env step", f"{med(name, 'pz'):,.0f} steps/s", ""),
             (name, "PettingZoo / Platoon-v0", f"{ratio_med(name, 'pz', 'ours'):.2f}x", ">= 0.5x"),
         ]
+        for key, what in PARTS:  # the vector env's parts, where the tree measured them
+            if all(key in r for r in runs[name]):
+                rows.insert(-2, (name, f"{what}, random topologies", f"{med(name, key):,.0f} decisions/s", ""))
     if "before" in trees:
         for key, what in (("ours", "Platoon-v0 step"), ("vec_rand", "vector env, random"), ("pz", "PettingZoo step")):
             r = statistics.median(a[key] / b[key] for a, b in zip(runs["now"], runs["before"]))

@@ -37,6 +37,30 @@ def test_link_rules():
         both.topology_of({**acts, "car_1": np.array([2, 0])})
 
 
+@pytest.mark.parametrize("scenario", ["paper", "chain6", "longlink8"])
+def test_the_requests_give_the_links_both_or_either_car_asks_for(scenario):
+    # an independent mask from each car's own links, on both lookups (a table up to 12 request
+    # entries; longlink8 has 16) and for rows given as arrays, lists and floats
+    from coalenv import scenarios
+
+    rng = np.random.default_rng(7)
+    for rule in ("both", "either"):
+        env = scenarios.make_parallel(scenario, link_rule=rule)
+        cfg = env.config
+        d = env.max_degree
+        for trial in range(60):
+            rows = {a: rng.integers(0, 2, size=d) for a in env.possible_agents}
+            asks = np.zeros((cfg.n_links, 2), dtype=bool)  # per link, its two cars' requests
+            for i, a in enumerate(env.possible_agents):
+                for slot, k in enumerate(env.own_links[i]):
+                    pair = cfg.links[k]
+                    asks[k, pair.index(i + 1)] = bool(rows[a][slot])
+            on = asks.all(axis=1) if rule == "both" else asks.any(axis=1)
+            want = int(sum(1 << k for k in np.flatnonzero(on)))
+            given = [rows, {a: r.tolist() for a, r in rows.items()}, {a: r.astype(float) for a, r in rows.items()}]
+            assert [env.topology_of(g) for g in given] == [want] * 3, (scenario, rule, trial)
+
+
 @pytest.mark.parametrize("disturbed", [False, True])
 def test_local_rewards_sum_to_the_team_reward(disturbed):
     kw = {"process_noise": 0.01, "leader": "random"} if disturbed else {}
