@@ -27,7 +27,7 @@ from agents.common import (  # noqa: E402
     split_env_id,
 )
 from agents.evaluate import evaluate, summarize  # noqa: E402
-from agents.sweep.suite import combined_interval, write_suite  # noqa: E402
+from agents.sweep.suite import FAILED, NA, NOT_RUN, combined_interval, suite_table, write_suite  # noqa: E402
 from coalenv import scenarios  # noqa: E402
 from coalenv.episode import EnvOptions  # noqa: E402
 from coalenv.errors import ConfigError, UnknownScenarioError  # noqa: E402
@@ -465,6 +465,25 @@ def test_the_tiny_suite_table_is_what_evaluate_says(tiny_suite, tmp_path):
     ref_id = trial_of(res, "reference", "paper")
     assert not (out / "trials" / ref_id / "train").exists()
     assert (out / "trials" / ref_id / "commands.txt").read_text().count("coalenv ") == 1
+
+
+def test_trials_without_a_result_or_still_retrying_are_not_shown_failed(tiny_suite):
+    # a sweep read back while it runs: the kind of each reason comes from the trial's status
+    spec, res, out = tiny_suite
+    results = copy.deepcopy(res.results)
+    del results[trial_of(res, "bounds", "costly")]  # no result yet
+    results[trial_of(res, "lmi-box", "costly")].update(status="retrying", metrics=None, error="worker died")
+    results[trial_of(res, "ppo", "costly")].update(status="failed", metrics=None, error="boom")
+    del results[trial_of(res, "ppo-shield-0.01", "costly")]
+    table = suite_table(sw.load_sweep(spec), results, out)
+    assert table["bound_kind"]["costly"] == NOT_RUN and table["bound_kind"]["paper"] is None
+    assert table["bound_reason"]["costly"].endswith("not run: unknown error")
+    rows = {r.name: r.cells for r in table["rows"]}
+    assert rows["hindsight"]["costly"].kind == NOT_RUN  # the bounds trial
+    assert rows["lmi:box"]["costly"].kind == NA and rows["lmi:box"]["costly"].reason == "retrying: worker died"
+    assert rows["ppo"]["costly"].kind == FAILED and rows["ppo"]["costly"].reason == "seed 0 failed: boom"
+    assert rows["ppo-shield-0.01"]["costly"].kind == NOT_RUN
+    assert all(rows[name]["paper"].vs_lmi is not None for name in rows)
 
 
 def test_the_tiny_suite_resumes_without_ray_and_is_not_overwritten(tiny_suite, tmp_path, monkeypatch):

@@ -104,6 +104,13 @@ def combined_interval(d: np.ndarray) -> tuple[float, tuple[float, float] | None]
     return mean, (mean - half, mean + half)
 
 
+def _status_kind(result: Mapping[str, Any] | None) -> str:
+    """The kind of reason of a trial without an evaluation: `NOT_RUN` (no result yet), `FAILED`,
+    else `NA` (a status such as ``retrying``)."""
+    status = (result or {}).get("status", "not run")
+    return NOT_RUN if status == "not run" else FAILED if status == "failed" else NA
+
+
 def _first_line(text: str | None) -> str:
     return text.strip().splitlines()[0] if (text or "").strip() else "unknown error"
 
@@ -211,9 +218,9 @@ def _reference(sc: str, sweep: Sweep, results, docs) -> _Scenario:
         else:
             ref.bound_reason, ref.bound_kind = f"trial {done.id}: {why}", NOT_PAIRED
     elif with_bound:
-        r = results[with_bound[0].id]
-        ref.bound_reason = f"trial {with_bound[0].id} {r['status']}: {_first_line(r.get('error'))}"
-        ref.bound_kind = FAILED
+        r = results.get(with_bound[0].id) or {}
+        ref.bound_reason = f"trial {with_bound[0].id} {r.get('status', 'not run')}: {_first_line(r.get('error'))}"
+        ref.bound_kind = _status_kind(r)
     else:  # the variant that has the bound is not run here, or none has it
         has = [v for v, o in sweep.variants.items() if BOUND in (o.get("policies") or [])]
         ref.bound_reason, ref.bound_kind = (
@@ -254,7 +261,7 @@ def _learner_row(name, trials: list[Trial], scenarios, refs, results, docs, abse
             if doc is None:
                 r = results.get(t.id) or {}
                 why.append(f"seed {t.seed} {r.get('status', 'not run')}: {_first_line(r.get('error'))}")
-                kinds.add(FAILED)
+                kinds.add(_status_kind(r))
                 continue
             model = next(iter(doc["policies"]))  # the trained model comes first
             unpaired = ref.unpaired(doc, model)
@@ -264,7 +271,7 @@ def _learner_row(name, trials: list[Trial], scenarios, refs, results, docs, abse
                 continue
             costs.append(_totals(doc, model))
             seeds.append(t.seed)
-        kind = NOT_PAIRED if NOT_PAIRED in kinds else (FAILED if kinds else None)
+        kind = next((k for k in (NOT_PAIRED, FAILED, NOT_RUN, NA) if k in kinds), None)
         if not costs:
             cells[sc] = Cell(planned=len(mine), reason="; ".join(why), kind=kind)
             continue
@@ -289,7 +296,7 @@ def _reference_row(name: str, sweep: Sweep, scenarios, refs, results, docs, abse
         if done is None:
             r = results.get(trials[0].id) or {}
             reason = f"{r.get('status', 'not run')}: {_first_line(r.get('error'))}"
-            cells[sc] = Cell(planned=1, reason=reason, kind=FAILED)
+            cells[sc] = Cell(planned=1, reason=reason, kind=_status_kind(r))
             continue
         doc = docs[done.id]
         if ref.lmi is None:
