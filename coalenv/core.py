@@ -202,6 +202,18 @@ class PlatoonCore:
         self._amat_t = np.ascontiguousarray(np.transpose(m.amat, (0, 2, 1)))
         self._gain_l_t = np.ascontiguousarray(np.transpose(m.gains_l, (0, 2, 1)))
 
+    def __getstate__(self) -> dict:
+        # `xi` and the per-row views share `_z`'s storage: a copy or a pickle rebuilds them from
+        # its own `_z` (copied as they are, they would be arrays of their own, left behind by steps)
+        state = self.__dict__.copy()
+        del state["xi"], state["_z_rows"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.xi = self._z[:, : self.n_xi]
+        self._z_rows = list(self._z)
+
     # ----------------------------------------------------------------- state
     def reset(
         self,

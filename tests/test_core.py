@@ -110,3 +110,49 @@ def test_a_batched_reset_gives_every_row_the_rho_of_a_one_row_reset(paper_table,
     np.testing.assert_array_equal(many.rho, np.array(rho))
     e = xhat0 - x0
     np.testing.assert_allclose(many.rho, np.einsum("ki,ij,kj->k", e, one.pbold, e), rtol=1e-13)
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_env_carries_on_alone_and_its_state_follows_its_steps(how):
+    import copy
+    import pickle
+
+    import gymnasium as gym
+
+    import coalenv
+
+    def dup(x):
+        return copy.deepcopy(x) if how == "deepcopy" else pickle.loads(pickle.dumps(x))
+
+    env = gym.make("coalenv/Platoon-v0").unwrapped
+    env.reset(seed=0)
+    for a in (7, 3):
+        env.step(a)
+    twin = dup(env)
+    before = env.state
+    for a in (5, 1, 6):
+        obs = twin.step(a)[0]
+        # the copy's state is its own and moves with its steps: x̂ (scaled) is the observation's
+        np.testing.assert_allclose(twin.state["xhat"] * 0.25, obs[:12], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(twin.core.xi[0, :16], np.concatenate([twin.state["x"], twin.state["u"]]), rtol=0)
+    assert env.state["k"] == before["k"] and np.array_equal(env.state["x"], before["x"])  # the original did not move
+    for a in (5, 1, 6):
+        env.step(a)
+    np.testing.assert_array_equal(env.state["x"], twin.state["x"])
+
+    pz = coalenv.parallel_env()
+    pz.reset(seed=1)
+    acts = {a: np.ones(2, dtype=np.int64) for a in pz.possible_agents}
+    pz.step(acts)
+    other = dup(pz)
+    pz.step(acts)
+    other.step(acts)
+    np.testing.assert_array_equal(other.state(), pz.state())
+
+    venv = gym.make_vec("coalenv/Platoon-v0", num_envs=3, vectorization_mode="vector_entry_point").unwrapped
+    venv.reset(seed=2)
+    copied = dup(venv)
+    o1 = venv.step(np.array([7, 0, 5]))[0]
+    o2 = copied.step(np.array([7, 0, 5]))[0]
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(copied.core.xi, venv.core.xi)
