@@ -188,14 +188,11 @@ class PlatoonCore:
         # scalar copies for `advance_one`
         self._bound2 = self.diverge_bound**2
         self._comm = m.link_cost_period.tolist()
-        self._rho_a = m.rho_a.tolist()
-        self._rho_b = m.rho_b.tolist()
         self._closed_form_ok = integrator == "auto"
-        # `advance_one`'s fast path: the fused matrix of every certified topology, by mask
-        self._one = {int(mk): self._fused[mk] for mk in np.flatnonzero(m.valid)} if self._closed_form_ok else {}
+        # `advance_one`'s fast path: every certified topology's entry, by mask (`_one_entries`)
+        self._one = self._one_entries(self._fused, 3) if self._closed_form_ok else {}
         self._all_valid = bool(m.valid.all())
-        self._one_car_cache: dict[int, np.ndarray] | None = None
-        self._q_car = 3 + cfg.n_cars
+        self._one_car_cache: dict[int, tuple] | None = None
         nxu = cfg.n_x + cfg.n_u
         self._nxu = nxu
         self._owner_onehot = (m.owner[:, None] == np.arange(cfg.n_cars)[None, :]).astype(float)
@@ -421,20 +418,23 @@ class PlatoonCore:
         Python scalars (one matrix product and one dot; about 3x faster than
         `advance` for one row); every other case goes through `advance`.
         """
-        fused = None if disturbance is not None else (self._one_car() if car_costs else self._one).get(mask)
-        if fused is not None:
+        entry = None if disturbance is not None else (self._one_car() if car_costs else self._one).get(mask)
+        if entry is not None:
+            fused, comm, rho_a, rho_b, quad, shape, state, xi, out = entry
             z0 = self._z_rows[row]
             y = z0.dot(fused)  # the method: less dispatch than `@` for one vector
-            w = self.n_xi + 1
-            q = self._q_car if car_costs else 3
-            vals = y[: q * w].reshape(q, w).dot(z0)
-            jx, je, norm2 = vals[:3].tolist() if car_costs else vals.tolist()
-            comm = self._comm[mask if charged is None else charged]
+            vals = y[quad].reshape(shape).dot(z0)
+            if car_costs:
+                jx, je, norm2 = vals[:3].tolist()
+            else:
+                jx, je, norm2 = vals.tolist()
+            if charged is not None:
+                comm = self._comm[charged]
             total = jx + je + comm
             if norm2 <= self._bound2 and total < math.inf:  # not diverged: nothing to settle
                 k = self.k.item(row) + self.period_steps
-                rho = self._rho_a[mask] * self.rho.item(row) + self._rho_b[mask]
-                z0[:] = y[q * w : (q + 1) * w]
+                rho = rho_a * self.rho.item(row) + rho_b
+                z0[:] = y[state]
                 self.rho[row] = rho
                 self.k[row] = k
                 self.topology[row] = mask
@@ -444,7 +444,7 @@ class PlatoonCore:
                     (
                         row,
                         mask,
-                        y[q * w : (q + 1) * w - 1],
+                        y[xi],
                         jx,
                         je,
                         comm,
@@ -453,7 +453,7 @@ class PlatoonCore:
                         k >= self.horizon_steps,
                         rho,
                         k,
-                        y[(q + 1) * w :] if self._out_w else None,
+                        y[out] if out is not None else None,
                         vals[3:] if car_costs else None,
                         None,
                         None,
@@ -469,11 +469,25 @@ class PlatoonCore:
         return StepResult(*(v if v is None else (v[0].tolist() if v.ndim == 1 else v[0]) for v in res))
 
     # ------------------------------------------------------------ internals
-    def _one_car(self) -> dict[int, np.ndarray]:
-        """`advance_one`'s fused matrices with every car's own-cost Gramian (built when first asked)."""
+    def _one_entries(self, fused: np.ndarray, q: int) -> dict[int, tuple]:
+        """`advance_one`'s entry of every certified topology, by mask: its fused matrix (``q``
+        quadratic-form blocks, then ``z_T`` and the readout), its period's link cost and ρ map
+        ``(a, b)``, and where each part of the product lies (the blocks' slice and shape, ``z_T``,
+        ``ξ_T``, the readout or None)."""
+        m = self.model
+        w = self.n_xi + 1
+        parts = (slice(0, q * w), (q, w), slice(q * w, (q + 1) * w), slice(q * w, (q + 1) * w - 1))
+        out = slice((q + 1) * w, None) if self._out_w else None
+        return {
+            int(mk): (fused[mk], self._comm[mk], float(m.rho_a[mk]), float(m.rho_b[mk]), *parts, out)
+            for mk in np.flatnonzero(m.valid)
+        }
+
+    def _one_car(self) -> dict[int, tuple]:
+        """`advance_one`'s entries with every car's own-cost Gramian after ``ΦᵀΦ`` (built when first asked)."""
         if self._one_car_cache is None:
             fc = kernels.car_cost_matrices(self._fused, self.model.gram_car)
-            self._one_car_cache = {mk: fc[mk] for mk in self._one}
+            self._one_car_cache = self._one_entries(fc, 3 + self.config.n_cars) if self._one else {}
         return self._one_car_cache
 
     def _settle(self, where, idx, masks, xi, jx, je, comm, norm2, rho, k, outputs, car, traj, rho_rec) -> StepResult:
