@@ -4,7 +4,9 @@ Usage: python benchmarks/make_speed.py [--repeats 3] [--scenarios paper chain6 l
 
 Each measurement is one fresh Python process that imports gymnasium and coalenv (not timed) and
 then times ``gym.make(scenario.gym_id)``: loading the gain table, building the env model of every
-topology (`coalenv.simulation.EnvModel`) and the simulation core. The table gives the median and
+topology (`coalenv.simulation.EnvModel`) and the simulation core; then, in the same process, the
+scenario's PettingZoo env (`coalenv.scenarios.make_parallel`, the table and model already built:
+the adapter alone). The table gives the median and
 the fastest wall time and the median CPU time (user + system) of the process over the repeats: on
 a shared machine the wall time also counts the waits for a core. With ``--baseline REV``
 (repeatable) the same runs on that commit (checked out with ``git worktree`` into a temporary
@@ -49,7 +51,10 @@ def measure(tree: str, scenario: str) -> dict[str, float]:
     env = gym.make(gym_id)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     env.close()
-    return {"wall": wall, "cpu": cpu}
+    # then the scenario's PettingZoo env, whose table and model this process already holds
+    t0 = time.perf_counter()
+    scenarios.make_parallel(scenario)
+    return {"wall": wall, "cpu": cpu, "pz": time.perf_counter() - t0}
 
 
 def bytecode_env() -> dict[str, str]:
@@ -112,12 +117,13 @@ def main() -> None:
                 ratio = f"{statistics.median(b['wall'] / a['wall'] for a, b in pairs):.1f}x"
             target = "< 1 s" if s == "longlink8" and name == "now" else ""
             fastest = f"{min(r['wall'] for r in runs[s, name]):.3f} s"
+            pz = f"{med(s, name, 'pz'):.3f} s"
             rows.append(
-                (s, name, f"{med(s, name, 'wall'):.3f} s", fastest, f"{med(s, name, 'cpu'):.3f} s", ratio, target)
+                (s, name, f"{med(s, name, 'wall'):.3f} s", fastest, f"{med(s, name, 'cpu'):.3f} s", ratio, pz, target)
             )
-    head = ("scenario", "tree", "gym.make wall", "fastest", "CPU (user + sys)", "tree / now", "target")
+    head = ("scenario", "tree", "gym.make wall", "fastest", "CPU (user + sys)", "tree / now", "then PZ", "target")
     for r in (head, *rows):
-        print(f"{r[0]:<10} {r[1]:<10} {r[2]:>14} {r[3]:>9} {r[4]:>17} {r[5]:>11}   {r[6]}")
+        print(f"{r[0]:<10} {r[1]:<10} {r[2]:>14} {r[3]:>9} {r[4]:>17} {r[5]:>11} {r[6]:>9}   {r[7]}")
     import gymnasium as gym
     import numpy as np
 
@@ -134,13 +140,16 @@ def main() -> None:
         f"gymnasium {gym.__version__}, BLAS threads {os.environ.get('OPENBLAS_NUM_THREADS')}, "
         f"{time.strftime('%Y-%m-%d')}. Medians of {args.repeats} interleaved repeats, one fresh process per "
         "tree, scenario and repeat, with the bytecode cache on (as an installed package has it; one untimed "
-        "process per tree first), timing `gym.make` only (imports excluded); the ratio is the median of "
+        "process per tree first), timing `gym.make` only (imports excluded), then the scenario's PettingZoo "
+        "env in the same process (`coalenv.scenarios.make_parallel`: the table and the env model already "
+        "built, so the PettingZoo adapter alone); the ratio is the median of "
         "the per-repeat ratios of the wall times"
         + (f"; the baseline trees are commits {', '.join(args.baseline)}" if args.baseline else "")
         + f". Load average (1 min) before / after: {load_before:.2f} / {load_after:.2f}.",
         "",
-        "| scenario | tree | gym.make wall | fastest wall | CPU (user + sys) | tree / now (wall) | target |",
-        "|---|---|---|---|---|---|---|",
+        "| scenario | tree | gym.make wall | fastest wall | CPU (user + sys) | tree / now (wall) "
+        "| then its PettingZoo env (wall) | target |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     lines += [f"| {' | '.join(r)} |" for r in rows]
     sys.path.insert(0, str(ROOT))  # this tree's coalenv (the measured trees run in their own processes)

@@ -8,7 +8,6 @@ for it (``link_rule="both"``, default) or when either does (``"either"``).
 
 from __future__ import annotations
 
-import itertools
 import math
 import warnings
 from typing import Any
@@ -135,11 +134,8 @@ class PlatoonParallelEnv(ParallelEnv):
             (1 << k, d * (a - 1) + self._own_links[a - 1].index(k), d * (b - 1) + self._own_links[b - 1].index(k))
             for k, (a, b) in enumerate(cfg.links)
         ]
-        # every request at once -> link bitmask, when the table stays small (4096 entries)
-        self._mask_of_bits = None
-        if d * n <= 12:
-            every = itertools.product((0, 1), repeat=d * n)
-            self._mask_of_bits = {bits: self._mask_of_requests(bits) for bits in every}
+        # every request seen -> link bitmask, when there are few enough to keep (at most 4096)
+        self._mask_of_bits: dict[tuple, int] | None = {} if d * n <= 12 else None
         self.model = g.model
         readout, bias, self._obs_index = self._build_observation_index()
         self._obs_index = list(self._obs_index)  # one row per topology: indexing a list is cheaper
@@ -275,11 +271,17 @@ class PlatoonParallelEnv(ParallelEnv):
                     return self._topology_of_rows(rows)
                 flat += bits
             key = tuple(flat)
-            table = self._mask_of_bits
-            mask = table.get(key) if table is not None else (self._mask_of_requests(key) if _BITS >= set(key) else None)
+            seen = self._mask_of_bits
+            mask = None if seen is None else seen.get(key)
+            if mask is None:
+                if not _BITS >= set(key):  # an entry other than 0 and 1
+                    return self._topology_of_rows(rows)
+                mask = self._mask_of_requests(key)
+                if seen is not None:
+                    seen[key] = mask
         except TypeError:  # a nested row: not hashable
             return self._topology_of_rows(rows)
-        return self._topology_of_rows(rows) if mask is None else mask
+        return mask
 
     def _topology_of_rows(self, rows: list[Any]) -> int:
         """`topology_of` for rows not given as 0/1 sequences of the right length: each is checked

@@ -39,8 +39,8 @@ def test_link_rules():
 
 @pytest.mark.parametrize("scenario", ["paper", "chain6", "longlink8"])
 def test_the_requests_give_the_links_both_or_either_car_asks_for(scenario):
-    # an independent mask from each car's own links, on both lookups (a table up to 12 request
-    # entries; longlink8 has 16) and for rows given as arrays, lists and floats
+    # an independent mask from each car's own links, for rows given as arrays, lists and floats, with
+    # the requests seen kept (up to 12 request entries) and not (longlink8 has 16)
     from coalenv import scenarios
 
     rng = np.random.default_rng(7)
@@ -58,7 +58,8 @@ def test_the_requests_give_the_links_both_or_either_car_asks_for(scenario):
             on = asks.all(axis=1) if rule == "both" else asks.any(axis=1)
             want = int(sum(1 << k for k in np.flatnonzero(on)))
             given = [rows, {a: r.tolist() for a, r in rows.items()}, {a: r.astype(float) for a, r in rows.items()}]
-            assert [env.topology_of(g) for g in given] == [want] * 3, (scenario, rule, trial)
+            # twice: the second time from what the env keeps of the requests it has seen
+            assert [env.topology_of(g) for g in given + given] == [want] * 6, (scenario, rule, trial)
 
 
 @pytest.mark.parametrize("disturbed", [False, True])
