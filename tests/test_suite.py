@@ -467,9 +467,12 @@ def test_the_tiny_suite_table_is_what_evaluate_says(tiny_suite, tmp_path):
     assert (out / "trials" / ref_id / "commands.txt").read_text().count("coalenv ") == 1
 
 
-def test_trials_without_a_result_or_still_retrying_are_not_shown_failed(tiny_suite):
+def test_trials_without_a_result_or_still_retrying_are_not_shown_failed(tiny_suite, tmp_path):
     # a sweep read back while it runs: the kind of each reason comes from the trial's status
     spec, res, out = tiny_suite
+    nothing = suite_table(sw.load_sweep(spec), {}, out)  # before any trial has run
+    assert {c.kind for r in nothing["rows"] for c in r.cells.values()} == {NOT_RUN}
+    assert nothing["rows"][0].cells["paper"].reason == "no trial of the scenario has run"
     results = copy.deepcopy(res.results)
     del results[trial_of(res, "bounds", "costly")]  # no result yet
     results[trial_of(res, "lmi-box", "costly")].update(status="retrying", metrics=None, error="worker died")
@@ -477,13 +480,20 @@ def test_trials_without_a_result_or_still_retrying_are_not_shown_failed(tiny_sui
     del results[trial_of(res, "ppo-shield-0.01", "costly")]
     table = suite_table(sw.load_sweep(spec), results, out)
     assert table["bound_kind"]["costly"] == NOT_RUN and table["bound_kind"]["paper"] is None
-    assert table["bound_reason"]["costly"].endswith("not run: unknown error")
+    assert table["bound_reason"]["costly"] == f"trial {trial_of(res, 'bounds', 'costly')} not run"
     rows = {r.name: r.cells for r in table["rows"]}
     assert rows["hindsight"]["costly"].kind == NOT_RUN  # the bounds trial
     assert rows["lmi:box"]["costly"].kind == NA and rows["lmi:box"]["costly"].reason == "retrying: worker died"
     assert rows["ppo"]["costly"].kind == FAILED and rows["ppo"]["costly"].reason == "seed 0 failed: boom"
     assert rows["ppo-shield-0.01"]["costly"].kind == NOT_RUN
     assert all(rows[name]["paper"].vs_lmi is not None for name in rows)
+    # a finished trial whose evaluation cannot be read is a failure
+    broken = tmp_path / "sw"
+    shutil.copytree(out, broken)
+    (broken / "trials" / trial_of(res, "ppo", "paper") / "evaluate" / "eval.json").unlink()
+    cell = next(r for r in suite_table(sw.load_sweep(spec), res.results, broken)["rows"] if r.name == "ppo").cells
+    assert cell["paper"].kind == FAILED
+    assert cell["paper"].reason == "seed 0 finished, but its evaluate/eval.json cannot be read"
 
 
 def test_the_tiny_suite_resumes_without_ray_and_is_not_overwritten(tiny_suite, tmp_path, monkeypatch):

@@ -104,11 +104,16 @@ def combined_interval(d: np.ndarray) -> tuple[float, tuple[float, float] | None]
     return mean, (mean - half, mean + half)
 
 
-def _status_kind(result: Mapping[str, Any] | None) -> str:
-    """The kind of reason of a trial without an evaluation: `NOT_RUN` (no result yet), `FAILED`,
-    else `NA` (a status such as ``retrying``)."""
+def _no_evaluation(result: Mapping[str, Any] | None) -> tuple[str, str]:
+    """Why a trial has no evaluation to read, and the kind of that reason: ``not run`` (no result
+    yet, `NOT_RUN`), its status and first error line (`FAILED` when it failed, `NA` while it is in
+    flight, retrying say), or a finished trial whose ``evaluate/eval.json`` cannot be read (`FAILED`)."""
     status = (result or {}).get("status", "not run")
-    return NOT_RUN if status == "not run" else FAILED if status == "failed" else NA
+    if status == "not run":
+        return "not run", NOT_RUN
+    if status == "finished":
+        return "finished, but its evaluate/eval.json cannot be read", FAILED
+    return f"{status}: {_first_line(result.get('error'))}", FAILED if status == "failed" else NA
 
 
 def _first_line(text: str | None) -> str:
@@ -206,7 +211,9 @@ def _reference(sc: str, sweep: Sweep, results, docs) -> _Scenario:
     ordered = [t for t in trials if not t.trains] + [t for t in trials if t.trains]
     src = next((t for t in ordered if docs[t.id] is not None and LMI in docs[t.id]["policies"]), None)
     if src is None:
-        ref.reason, ref.reason_kind = "no trial of the scenario finished", FAILED
+        kinds = {_no_evaluation(results.get(t.id))[1] for t in trials}
+        ref.reason_kind = next(k for k in (FAILED, NA, NOT_RUN) if k in kinds)
+        ref.reason = "no trial of the scenario has run" if kinds == {NOT_RUN} else "no trial of the scenario finished"
         return ref
     ref.lmi, ref.doc = _totals(docs[src.id], LMI), docs[src.id]
     with_bound = [t for t in trials if BOUND in t.policies]
@@ -218,9 +225,8 @@ def _reference(sc: str, sweep: Sweep, results, docs) -> _Scenario:
         else:
             ref.bound_reason, ref.bound_kind = f"trial {done.id}: {why}", NOT_PAIRED
     elif with_bound:
-        r = results.get(with_bound[0].id) or {}
-        ref.bound_reason = f"trial {with_bound[0].id} {r.get('status', 'not run')}: {_first_line(r.get('error'))}"
-        ref.bound_kind = _status_kind(r)
+        why, ref.bound_kind = _no_evaluation(results.get(with_bound[0].id))
+        ref.bound_reason = f"trial {with_bound[0].id} {why}"
     else:  # the variant that has the bound is not run here, or none has it
         has = [v for v, o in sweep.variants.items() if BOUND in (o.get("policies") or [])]
         ref.bound_reason, ref.bound_kind = (
@@ -259,9 +265,9 @@ def _learner_row(name, trials: list[Trial], scenarios, refs, results, docs, abse
         for t in mine:
             doc = docs[t.id]
             if doc is None:
-                r = results.get(t.id) or {}
-                why.append(f"seed {t.seed} {r.get('status', 'not run')}: {_first_line(r.get('error'))}")
-                kinds.add(_status_kind(r))
+                text, kind = _no_evaluation(results.get(t.id))
+                why.append(f"seed {t.seed} {text}")
+                kinds.add(kind)
                 continue
             model = next(iter(doc["policies"]))  # the trained model comes first
             unpaired = ref.unpaired(doc, model)
@@ -294,9 +300,8 @@ def _reference_row(name: str, sweep: Sweep, scenarios, refs, results, docs, abse
             continue
         done = next((t for t in trials if docs[t.id] is not None), None)
         if done is None:
-            r = results.get(trials[0].id) or {}
-            reason = f"{r.get('status', 'not run')}: {_first_line(r.get('error'))}"
-            cells[sc] = Cell(planned=1, reason=reason, kind=_status_kind(r))
+            reason, kind = _no_evaluation(results.get(trials[0].id))
+            cells[sc] = Cell(planned=1, reason=reason, kind=kind)
             continue
         doc = docs[done.id]
         if ref.lmi is None:
