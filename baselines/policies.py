@@ -55,7 +55,7 @@ class Policy:
         raise NotImplementedError
 
     def _format(self, masks: np.ndarray) -> np.ndarray:
-        return mask_to_action(np.asarray(masks), self.action_format, self.config.n_links)
+        return mask_to_action(masks, self.action_format, self.config.n_links)
 
     def predict(
         self,

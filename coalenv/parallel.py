@@ -137,8 +137,8 @@ class PlatoonParallelEnv(ParallelEnv):
         # every request seen -> link bitmask, when there are few enough to keep (at most 4096)
         self._mask_of_bits: dict[tuple, int] | None = {} if d * n <= 12 else None
         self.model = g.model
-        readout, bias, self._obs_index = self._build_observation_index()
-        self._obs_index = list(self._obs_index)  # one row per topology: indexing a list is cheaper
+        readout, bias, index = self._build_observation_index()
+        self._obs_index = list(index)  # one row per topology: indexing a list is cheaper
         self.core = make_core(self.gain_table, self.options, 1, readout=readout, readout_bias=bias)
         own_link_count = np.array(
             [[sum(mask >> k & 1 for k in own) for own in self._own_links] for mask in range(self.n_topologies)],

@@ -39,6 +39,8 @@ BOUND = "hindsight"
 PAIRED_RTOL = 1e-9
 #: The kinds of reason a cell or the bound has no number, as the table names them.
 NOT_RUN, NOT_PAIRED, FAILED, NA = "not run", "not paired", "failed", "n/a"
+#: The kind shown for several reasons (a cell's seeds, a scenario's trials): the first of these present.
+KIND_ORDER = (NOT_PAIRED, FAILED, NA, NOT_RUN)
 
 
 @dataclass
@@ -212,7 +214,7 @@ def _reference(sc: str, sweep: Sweep, results, docs) -> _Scenario:
     src = next((t for t in ordered if docs[t.id] is not None and LMI in docs[t.id]["policies"]), None)
     if src is None:
         kinds = {_no_evaluation(results.get(t.id))[1] for t in trials}
-        ref.reason_kind = next(k for k in (FAILED, NA, NOT_RUN) if k in kinds)
+        ref.reason_kind = next(k for k in KIND_ORDER if k in kinds)
         ref.reason = "no trial of the scenario has run" if kinds == {NOT_RUN} else "no trial of the scenario finished"
         return ref
     ref.lmi, ref.doc = _totals(docs[src.id], LMI), docs[src.id]
@@ -277,7 +279,7 @@ def _learner_row(name, trials: list[Trial], scenarios, refs, results, docs, abse
                 continue
             costs.append(_totals(doc, model))
             seeds.append(t.seed)
-        kind = next((k for k in (NOT_PAIRED, FAILED, NOT_RUN, NA) if k in kinds), None)
+        kind = next((k for k in KIND_ORDER if k in kinds), None)
         if not costs:
             cells[sc] = Cell(planned=len(mine), reason="; ".join(why), kind=kind)
             continue
